@@ -55,6 +55,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--ckpt-every", type=int, default=None, help="steps between checkpoints (default 50)")
     parser.add_argument("--log-every", type=int, default=None, help="steps between metric lines (default 10)")
     parser.add_argument("--seed", type=int, default=None, help="init, data order and demo seed (default 0)")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                        help="stop (with a checkpoint) once the training loop has run this long")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--dry-run", action="store_true", help="build the model abstractly and report its size")
     parser.add_argument("policy_overrides", nargs="*", metavar="FIELD=VALUE",
@@ -73,7 +75,8 @@ def run_changes(args: argparse.Namespace) -> dict:
     """The ``RunConfig`` fields set by flags (flags left out keep the defaults, or the resumed run's)."""
     flags = {"task": args.task, "policy": args.policy, "preset": args.preset, "steps": args.steps,
              "data_dir": args.data, "num_demos": args.num_demos, "out_dir": args.out,
-             "ckpt_every": args.ckpt_every, "log_every": args.log_every, "seed": args.seed}
+             "ckpt_every": args.ckpt_every, "log_every": args.log_every, "seed": args.seed,
+             "time_limit_s": args.time_limit}
     return {k: v for k, v in flags.items() if v is not None}
 
 

@@ -44,6 +44,8 @@ class RunConfig:
     dataset folder (default ``data/<task>``); if it holds no dataset, ``num_demos`` episodes are generated
     there first, at ``demo_camera`` (W, H) resolution (None: the task's) and capped at ``demo_max_steps``
     control steps (None: the task's). out_dir: the run folder (default ``runs/<task>-<policy>-<time>``).
+    time_limit_s: wall-clock budget of the training loop (setup excluded); when a metric line finds it
+    spent, the run checkpoints and stops early (``--resume`` continues it to ``steps``).
 
     The defaults are the CPU-sized run of ``python -m foarjax.train --task peel``: 8 generated demos and
     150 steps of the small preset at batch 8 (about 1.5-2 s per step on a 2-core CPU).
@@ -62,11 +64,14 @@ class RunConfig:
     demo_camera: tuple[int, int] | None = None
     demo_max_steps: int | None = None
     out_dir: str | None = None
+    time_limit_s: float | None = None
 
     def __post_init__(self):
         for name in ("steps", "ckpt_every", "keep_last", "log_every", "num_demos"):
             if getattr(self, name) < 1:
                 raise ValueError(f"run.{name} must be >= 1, got {getattr(self, name)}")
+        if self.time_limit_s is not None and not self.time_limit_s > 0:
+            raise ValueError(f"run.time_limit_s must be > 0 seconds, got {self.time_limit_s}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -320,7 +325,8 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     setup_s = time.perf_counter() - start_time
 
     metrics_file = open(paths.metrics, "a")
-    last_log_time, last_log_step, final = time.perf_counter(), first_step, {}
+    loop_start = time.perf_counter()
+    last_log_time, last_log_step, final, stopped_at = loop_start, first_step, {}, None
     try:
         with tqdm(total=run_cfg.steps, initial=first_step, unit="step", disable=not progress,
                   desc=f"train {run_cfg.policy} on {run_cfg.task}") as bar:
@@ -332,6 +338,8 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                 if step % run_cfg.log_every == 0 or last:
                     values = {k: float(v) for k, v in jax.device_get(metrics).items()}
                     now = time.perf_counter()
+                    if not last and run_cfg.time_limit_s is not None and now - loop_start > run_cfg.time_limit_s:
+                        last, stopped_at = True, step
                     rate = (step - last_log_step) * cfgs.train.batch_size / max(now - last_log_time, 1e-9)
                     final = {"step": step, **values, "samples_per_s": rate, "wall_s": now - start_time}
                     metrics_file.write(json.dumps(final) + "\n")
@@ -340,17 +348,26 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                     bar.set_postfix(loss=f"{values['loss']:.4f}", samples_s=f"{rate:.1f}")
                 if step % run_cfg.ckpt_every == 0 or last:
                     save_train_state(run_dir, state, config, run_cfg.keep_last)
+                if stopped_at is not None:
+                    log(f"time limit of {run_cfg.time_limit_s:.0f} s reached: stopped at step {step} of "
+                        f"{run_cfg.steps} (continue with --resume)")
+                    break
     finally:
         metrics_file.close()
     plot_losses(paths.metrics, paths.loss_plot)
-    return {"run_dir": run_dir, "steps": run_cfg.steps, "first_step": first_step, "final": final,
+    last_step = stopped_at if stopped_at is not None else run_cfg.steps
+    return {"run_dir": run_dir, "steps": last_step, "planned_steps": run_cfg.steps, "first_step": first_step,
+            "final": final,
             "setup_s": setup_s, "total_s": time.perf_counter() - start_time, "devices": mesh.devices.size,
             "device": str(jax.devices()[0].device_kind), "dataset": dataset_path}
 
 
 def summary_table(summary: dict) -> str:
     final = summary["final"]
-    rows = [("run", summary["run_dir"]), ("steps", f"{summary['first_step']} -> {summary['steps']}"),
+    steps = f"{summary['first_step']} -> {summary['steps']}"
+    if summary.get("planned_steps", summary["steps"]) != summary["steps"]:
+        steps += f" (of {summary['planned_steps']}: time limit)"
+    rows = [("run", summary["run_dir"]), ("steps", steps),
             ("final loss", f"{final.get('loss', float('nan')):.4f}"),
             ("samples/s", f"{final.get('samples_per_s', float('nan')):.1f}"),
             ("setup (s)", f"{summary['setup_s']:.1f}"), ("total (s)", f"{summary['total_s']:.1f}"),

@@ -22,7 +22,7 @@ STEPS = 4
 # third compile the same programs from the cache (the cache cannot be switched on inside a test process
 # that has compiled before). It prints the run summaries as its last line.
 TRAIN_SCRIPT = r"""
-import json, sys
+import dataclasses, json, sys
 from foarjax import _xla_env
 _xla_env.add_cpu_xla_flags()
 _xla_env.enable_compilation_cache(sys.argv[2])
@@ -38,10 +38,13 @@ def run_cfg(name, n):
 
 overrides = [f"train.total_steps={steps}"]
 full = train_loop.train(train_loop.resolve_configs(run_cfg("full", steps), overrides), **quiet)
+# A time budget that is spent by the first metric line: the run checkpoints step 1 and stops.
+timed_cfg = dataclasses.replace(run_cfg("timed", steps), time_limit_s=1e-6)
+timed = train_loop.train(train_loop.resolve_configs(timed_cfg, overrides), **quiet)
 train_loop.train(train_loop.resolve_configs(run_cfg("split", steps // 2), overrides), **quiet)
 # Resuming takes the saved configs; only the number of steps is extended.
 resumed = train_loop.train(train_loop.resume_configs(tmp + "/runs/split", {"steps": steps}), resume=True, **quiet)
-print(json.dumps({"full": full, "resumed": resumed}))
+print(json.dumps({"full": full, "resumed": resumed, "timed": timed}))
 """
 
 
@@ -56,7 +59,7 @@ def runs(tmp_path_factory):
                            str(STEPS)], capture_output=True, text=True, env=env, timeout=3600)
     assert proc.returncode == 0, proc.stderr[-4000:]
     summaries = json.loads(proc.stdout.strip().splitlines()[-1])
-    return tmp, summaries["full"], summaries["resumed"]
+    return tmp, summaries["full"], summaries["resumed"], summaries["timed"]
 
 
 def _train(tmp, name, steps):
@@ -67,7 +70,7 @@ def _train(tmp, name, steps):
 
 
 def test_generated_dataset_and_run_artifacts(runs):
-    tmp, full, _ = runs
+    tmp, full, *_ = runs
     run_dir = full["run_dir"]
     paths = artifacts.run_paths(run_dir)
     meta = json.loads((tmp / "data" / "meta.json").read_text())
@@ -91,7 +94,7 @@ def test_generated_dataset_and_run_artifacts(runs):
 
 
 def test_resume_is_bit_exact(runs):
-    _, full, resumed = runs
+    _, full, resumed, _ = runs
     assert resumed["first_step"] == STEPS // 2
     a = load_checkpoint(artifacts.run_paths(full["run_dir"]).checkpoints)
     b = load_checkpoint(artifacts.run_paths(resumed["run_dir"]).checkpoints)
@@ -108,8 +111,17 @@ def test_resume_is_bit_exact(runs):
             assert ra[key] == rb[key], (ra["step"], key)
 
 
+def test_time_limit_stops_early_with_a_checkpoint(runs):
+    *_, timed = runs
+    assert timed["steps"] == 1 and timed["planned_steps"] == STEPS
+    assert [s for s, _ in list_checkpoints(artifacts.run_paths(timed["run_dir"]).checkpoints)] == [1]
+    assert "of 4: time limit" in train_loop.summary_table(timed)
+    with pytest.raises(ValueError, match="time_limit_s"):
+        train_loop.RunConfig(time_limit_s=0.0)
+
+
 def test_trained_policy_loads_the_final_weights(runs):
-    _, full, _ = runs
+    _, full, *_ = runs
     trained = artifacts.load_trained_policy(full["run_dir"], expected_policy=POLICY)
     ckpt = load_checkpoint(artifacts.run_paths(full["run_dir"]).checkpoints)
     assert trained.step == STEPS and trained.task == TASK and trained.policy.name == POLICY
@@ -122,7 +134,7 @@ def test_trained_policy_loads_the_final_weights(runs):
 
 
 def test_bad_input_is_a_clear_error(runs, tmp_path):
-    tmp, full, _ = runs
+    tmp, full, *_ = runs
     with pytest.raises(ValueError, match="unknown task 'mop'"):
         train_loop.resolve_configs(train_loop.RunConfig(task="mop"))
     with pytest.raises(ValueError, match="unknown policy 'foo'"):
@@ -148,7 +160,7 @@ def test_bad_input_is_a_clear_error(runs, tmp_path):
 def test_corrupt_checkpoint_is_a_clear_error(runs, tmp_path):
     import shutil
 
-    _, full, _ = runs
+    _, full, *_ = runs
     copy = tmp_path / "run"
     shutil.copytree(full["run_dir"], copy)
     ckpt = list_checkpoints(artifacts.run_paths(str(copy)).checkpoints)[-1][1]
@@ -182,7 +194,7 @@ def test_cli_parses_flags_and_overrides(capsys):
 def test_cli_resume_of_a_finished_run_runs_no_step(runs, capsys):
     from foarjax import train
 
-    _, _, resumed = runs
+    _, _, resumed, _ = runs
     assert train.main(["--out", resumed["run_dir"], "--resume", "--quiet"]) == 0
     assert f"{STEPS} -> {STEPS}" in capsys.readouterr().out
     assert train.main(["--out", resumed["run_dir"], "--resume", "--quiet", "--train.lr=1.0"]) == 2
