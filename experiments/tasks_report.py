@@ -15,6 +15,7 @@ Prints a markdown table and writes JSON (``--out``, atomically).
 from __future__ import annotations
 
 import argparse
+import ast
 import time
 
 import foarjax  # noqa: F401  (sets the MJX CPU XLA flags before jax is imported)
@@ -56,6 +57,14 @@ def run_variant(task, variant: str, seeds: np.ndarray, batch: int) -> dict:
             row[key[len("metric_"):]] = float(merged[key].mean())
     return row
 
+def parse_override_value(text: str):
+    """'3' -> 3, '0.5' -> 0.5, 'True' -> True, '(1, 2)' -> (1, 2); anything else stays a string ('move')."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", default="wipe,wipe_general")
@@ -75,7 +84,7 @@ def main() -> None:
     overrides = {}
     for item in args.override:
         key, _, text = item.partition("=")
-        overrides[key] = text if not text.replace(".", "", 1).isdigit() else float(text)
+        overrides[key] = parse_override_value(text)
     seeds = np.arange(args.first_seed, args.first_seed + args.seeds)
     report = {"jax": jax.__version__, "devices": [str(d) for d in jax.devices()], "overrides": overrides,
               "tasks": {}}
