@@ -43,20 +43,23 @@ class ChunkPolicy:
         return sample
 
 
-def _trained(task_name="peel", policy=ChunkPolicy(), params=None):
+PEEL = sim.make("peel", camera=CAMERA)
+# Jitted once for the module: MJX's reset run op by op compiles each op separately (~35 s on 2 CPU cores).
+reset_peel = jax.jit(PEEL.reset)
+
+
+def _trained():
+    """The stand-in policy on peel, with one slowly rising chunk (finite, reachable) per env for two envs."""
     norm = fixed_norm_stats()
-    if params is None:
-        task = sim.make(task_name, camera=CAMERA)
-        home = np.asarray(task.reset(jax.random.PRNGKey(0)).prev_target)
-        chunk = np.repeat(home[None], POLICY_CFG.action_horizon, 0)
-        chunk[:, 2] += np.linspace(0.0, 0.02, POLICY_CFG.action_horizon)  # a slow rise: finite, reachable
-        chunk = world_to_chunk(jnp.asarray(chunk), norm, camera_to_world(CAMERA))
-        params = {"chunk": jnp.stack([chunk, chunk])}  # two envs
+    home = np.asarray(reset_peel(jax.random.PRNGKey(0)).prev_target)
+    chunk = np.repeat(home[None], POLICY_CFG.action_horizon, 0)
+    chunk[:, 2] += np.linspace(0.0, 0.02, POLICY_CFG.action_horizon)
+    chunk = world_to_chunk(jnp.asarray(chunk), norm, camera_to_world(CAMERA))
     pipeline = PipelineConfig(image_size=POLICY_CFG.image_size, ft_history=POLICY_CFG.ft_history,
                               horizon=POLICY_CFG.action_horizon)
-    return TrainedPolicy(policy=policy, policy_cfg=POLICY_CFG, params=params, model_state={}, norm_stats=norm,
-                         pipeline_cfg=pipeline, task=task_name, task_overrides={"camera": CAMERA}, step=0,
-                         checkpoint="", config={})
+    return TrainedPolicy(policy=ChunkPolicy(), policy_cfg=POLICY_CFG, params={"chunk": jnp.stack([chunk, chunk])},
+                         model_state={}, norm_stats=norm, pipeline_cfg=pipeline, task="peel",
+                         task_overrides={"camera": CAMERA}, step=0, checkpoint="", config={})
 
 
 class NanFTPeel(PeelTask):
@@ -74,9 +77,8 @@ def trained():
 
 @pytest.fixture(scope="module")
 def reactive_run(trained):
-    task = sim.make("peel", camera=CAMERA)
     cfg = EvalConfig(episodes=2, batch=2, max_steps=STEPS, video_episodes=1, record_ft=True)
-    return jax.device_get(make_closed_loop(task, trained, cfg)(episode_keys(0, 2)))
+    return jax.device_get(make_closed_loop(PEEL, trained, cfg)(episode_keys(0, 2)))
 
 
 def test_shapes_and_finite_metrics(reactive_run):
@@ -173,7 +175,7 @@ def test_chunk_camera_world_round_trip_and_reference():
 @pytest.mark.parametrize("switch", ["off", "phi1", "detect"])
 def test_reactive_switches(trained, switch):
     """Each ablation switch; "off" also feeds env 1 a NaN chunk, "detect" runs a sensor that drops out."""
-    task = NanFTPeel(sim.make("peel", camera=CAMERA).cfg) if switch == "detect" else sim.make("peel", camera=CAMERA)
+    task = NanFTPeel(PEEL.cfg) if switch == "detect" else PEEL
     if switch == "off":
         trained = trained._replace(params={"chunk": trained.params["chunk"].at[1, 0, 0].set(jnp.nan)})
     keys = episode_keys(1, 2)
@@ -188,7 +190,7 @@ def test_reactive_switches(trained, switch):
         # env 1's chunk is not finite: never added, nothing valid, the reset target is held
         assert metrics["action_fault"].tolist() == [0.0, 1.0]
         assert traj["valid"][0].all() and not traj["valid"][1].any()
-        home = np.asarray(task.reset(jax.random.split(keys[1])[0]).prev_target)
+        home = np.asarray(reset_peel(jax.random.split(keys[1])[0]).prev_target)
         np.testing.assert_allclose(traj["action"][1], np.broadcast_to(home, (9, 10)), atol=1e-6)
     if switch == "phi1":
         assert np.all(traj["phi"] == 1.0) and traj["use_contact"].all()
@@ -206,9 +208,8 @@ def test_reactive_switches(trained, switch):
 
 
 def test_clear_errors(trained):
-    peel = sim.make("peel", camera=CAMERA)
     with pytest.raises(ValueError, match="trained on task 'wipe'"):
-        make_closed_loop(peel, trained._replace(task="wipe"), EvalConfig())
+        make_closed_loop(PEEL, trained._replace(task="wipe"), EvalConfig())
     with pytest.raises(ValueError, match="wipe_general only"):
         make_eval_task(trained, EvalConfig(disturbance="move"))
     with pytest.raises(ValueError, match="unknown reactive switch"):
@@ -218,8 +219,8 @@ def test_clear_errors(trained):
     with pytest.raises(ValueError, match="episodes and batch"):
         EvalConfig(episodes=0)
     with pytest.raises(ValueError, match="must match the policy"):
-        make_closed_loop(peel, trained, EvalConfig(reactive=ReactiveConfig(
+        make_closed_loop(PEEL, trained, EvalConfig(reactive=ReactiveConfig(
             ensemble=dataclasses.replace(ReactiveConfig().ensemble, action_dim=7))))
-    run = make_closed_loop(peel, trained, EvalConfig(max_steps=1))
+    run = make_closed_loop(PEEL, trained, EvalConfig(max_steps=1))
     with pytest.raises(ValueError, match="keys: expected shape"):
         run(jnp.zeros((2, 3), jnp.uint32))
