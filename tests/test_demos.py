@@ -126,7 +126,8 @@ def test_tiny_end_to_end_run_is_valid_and_bit_identical(tmp_path, capsys, monkey
     monkeypatch.setenv("FOARJAX_CACHE_DIR", str(tmp_path / "jax_cache"))  # the second run compiles from it
     from foarjax.data import open_dataset, validate_dataset
 
-    argv = ["--task", "wipe", "--num", "3", "--batch", "2", "--max-steps", "3", "--camera", "16x12",
+    # Batch 2, 4 steps, 16x12: the rollout tests/test_train_loop.py generates its dataset with (compiled once).
+    argv = ["--task", "wipe", "--num", "3", "--batch", "2", "--max-steps", "4", "--camera", "16x12",
             "--seed", "5", "--quiet"]
     assert demos.main(argv + ["--out", str(tmp_path / "a")]) == 0
     table = capsys.readouterr().out
@@ -137,6 +138,6 @@ def test_tiny_end_to_end_run_is_valid_and_bit_identical(tmp_path, capsys, monkey
     assert meta_a["checksums"] == meta_b["checksums"]
     assert meta_a["num_episodes"] == 3 and meta_a["image_size"] == [12, 16]
     ds = open_dataset(tmp_path / "a")
-    assert np.all(ds["length"] <= 3) and ds.episode(2)["rgb"].shape[1:] == (12, 16, 3)
+    assert np.all(ds["length"] <= 4) and ds.episode(2)["rgb"].shape[1:] == (12, 16, 3)
     assert os.path.isfile(tmp_path / "a" / "preview" / "episode0_ft.png")
     assert not os.path.exists(tmp_path / "b" / "preview")

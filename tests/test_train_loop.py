@@ -1,9 +1,8 @@
 """The training run end to end on a tiny generated dataset: artifacts, exact resume, loading, bad input."""
 
+import dataclasses
 import json
 import os
-import subprocess
-import sys
 
 import jax
 import numpy as np
@@ -18,48 +17,29 @@ TASK, POLICY = "wipe", "foar_3dcls"  # FoAR with the predictor on h_s: the BCE p
 STEPS = 4
 
 
-# The three trainings run in one subprocess with a fresh persistent compilation cache, so the second and
-# third compile the same programs from the cache (the cache cannot be switched on inside a test process
-# that has compiled before). It prints the run summaries as its last line.
-TRAIN_SCRIPT = r"""
-import dataclasses, json, sys
-from foarjax import _xla_env
-_xla_env.add_cpu_xla_flags()
-_xla_env.enable_compilation_cache(sys.argv[2])
-from foarjax import train_loop
-
-tmp, policy, steps = sys.argv[1], sys.argv[3], int(sys.argv[4])
-quiet = dict(progress=False, log=lambda *_: None)
-
-def run_cfg(name, n):
-    return train_loop.RunConfig(task="wipe", policy=policy, preset="tiny", steps=n, ckpt_every=2, log_every=1,
-                                seed=3, data_dir=tmp + "/data", num_demos=2, demo_camera=(16, 12),
-                                demo_max_steps=4, out_dir=tmp + "/runs/" + name)
-
-overrides = [f"train.total_steps={steps}"]
-full = train_loop.train(train_loop.resolve_configs(run_cfg("full", steps), overrides), **quiet)
-# A time budget that is spent by the first metric line: the run checkpoints step 1 and stops.
-timed_cfg = dataclasses.replace(run_cfg("timed", steps), time_limit_s=1e-6)
-timed = train_loop.train(train_loop.resolve_configs(timed_cfg, overrides), **quiet)
-train_loop.train(train_loop.resolve_configs(run_cfg("split", steps // 2), overrides), **quiet)
-# Resuming takes the saved configs; only the number of steps is extended.
-resumed = train_loop.train(train_loop.resume_configs(tmp + "/runs/split", {"steps": steps}), resume=True, **quiet)
-print(json.dumps({"full": full, "resumed": resumed, "timed": timed}))
-"""
-
-
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """A full run of STEPS steps and one of STEPS/2 steps resumed to STEPS, on a generated dataset."""
+    """A full run of STEPS steps, one stopped by its time budget, and one of STEPS/2 steps resumed to STEPS,
+    all on one generated dataset (in this process: the session's compilation cache serves the later runs)."""
     tmp = tmp_path_factory.mktemp("train")
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                                         env.get("PYTHONPATH", "")])
-    proc = subprocess.run([sys.executable, "-c", TRAIN_SCRIPT, str(tmp), str(tmp / "jax_cache"), POLICY,
-                           str(STEPS)], capture_output=True, text=True, env=env, timeout=3600)
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    summaries = json.loads(proc.stdout.strip().splitlines()[-1])
-    return tmp, summaries["full"], summaries["resumed"], summaries["timed"]
+    quiet = dict(progress=False, log=lambda *_: None)
+
+    def run_cfg(name, steps):
+        # The demo settings match tests/test_demos.py's end-to-end run, so the expert rollout compiles once.
+        return train_loop.RunConfig(task=TASK, policy=POLICY, preset="tiny", steps=steps, ckpt_every=2, log_every=1,
+                                    seed=3, data_dir=str(tmp / "data"), num_demos=2, demo_camera=(16, 12),
+                                    demo_max_steps=4, out_dir=str(tmp / "runs" / name))
+
+    overrides = [f"train.total_steps={STEPS}"]
+    full = train_loop.train(train_loop.resolve_configs(run_cfg("full", STEPS), overrides), **quiet)
+    # A time budget that is spent by the first metric line: the run checkpoints step 1 and stops.
+    timed_cfg = dataclasses.replace(run_cfg("timed", STEPS), time_limit_s=1e-6)
+    timed = train_loop.train(train_loop.resolve_configs(timed_cfg, overrides), **quiet)
+    train_loop.train(train_loop.resolve_configs(run_cfg("split", STEPS // 2), overrides), **quiet)
+    # Resuming takes the saved configs; only the number of steps is extended.
+    resumed = train_loop.train(train_loop.resume_configs(str(tmp / "runs" / "split"), {"steps": STEPS}),
+                               resume=True, **quiet)
+    return tmp, full, resumed, timed
 
 
 def _train(tmp, name, steps):

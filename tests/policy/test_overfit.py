@@ -27,11 +27,17 @@ def test_overfit_fixed_batch_and_sample_near_target():
     batch["contact"] = jnp.asarray([1.0, 0.0, 1.0, 0.0])
     # cosine decay to zero over the run: the last steps refine the fit at a small learning rate
     train_cfg = TrainConfig(lr=1e-3, warmup_steps=0, total_steps=STEPS, batch_size=4)
-    state = init_train_state(pol, cfg, train_cfg)
+    # Jitted, the init and the gradient below compile as one program each; run op by op they compile
+    # every op separately (about a minute on 2 CPU cores).
+    state = jax.jit(lambda: init_train_state(pol, cfg, train_cfg))()
 
     # phi is not detached: the action loss alone (alpha = 0) reaches the contact predictor.
     no_bce = dataclasses.replace(cfg, alpha=0.0)
-    grads = jax.grad(lambda p: pol.loss(p, state.model_state, no_bce, batch, jax.random.PRNGKey(3))[0])(state.params)
+
+    def action_loss(params):
+        return pol.loss(params, state.model_state, no_bce, batch, jax.random.PRNGKey(3))[0]
+
+    grads = jax.jit(jax.grad(action_loss))(state.params)
     predictor_grad = sum(float(jnp.sum(jnp.abs(g))) for g in jax.tree_util.tree_leaves(grads["contact_predictor"]))
     assert predictor_grad > 0.0
 
