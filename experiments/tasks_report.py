@@ -52,9 +52,11 @@ def run_variant(task, variant: str, seeds: np.ndarray, batch: int) -> dict:
            "score_mean": float(score.mean()), "score_ci95": bootstrap_interval(score, rng),
            "success_rate": float(merged["success"].mean()), "mean_length": float(merged["length"].mean()),
            "per_episode_score": score.tolist(), "grasp_kind": merged["grasp_kind"].tolist()}
+    row["per_episode"] = {}
     for key in merged:
         if key.startswith("metric_") and key not in ("metric_score", "metric_success"):
             row[key[len("metric_"):]] = float(merged[key].mean())
+            row["per_episode"][key[len("metric_"):]] = merged[key].astype(np.float64).round(4).tolist()
     return row
 
 def parse_override_value(text: str):

@@ -12,7 +12,8 @@ import foarjax.sim as sim
 from foarjax.geometry import euler_to_matrix, quat_to_matrix
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.robot import ctrl_from_target
-from foarjax.sim.tasks.base import State
+from foarjax.geometry import matrix_to_rotation_6d
+from foarjax.sim.tasks.base import State, hold_if_stopped, latch_protective_stop
 
 TINY_CAMERA = CameraConfig(width=8, height=6)
 
@@ -168,6 +169,55 @@ def test_disturbances_fire_at_the_set_time():
     w, x, y, z = quat
     normal = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
     np.testing.assert_allclose(normal, rot0[:, 2], atol=1e-5)
+
+
+def test_protective_stop_latches_once_and_holds_the_pose_of_that_moment(task, placed):
+    state, progress, _, _ = placed(3, 0.02, 0.0, 0.1, -0.002)
+    assert not bool(progress["stopped"])  # a normal press (a few N) does not stop the arm
+    assert 0.0 < float(progress["max_pad_force"]) < task.cfg.protective_stop_force
+    limit, site = task.cfg.protective_stop_force, task.robot.tcp_site
+    data = state.data
+    fields = {"stopped": jnp.zeros((), bool), "stop_target": jnp.zeros(10)}
+    below = latch_protective_stop(fields, jnp.float32(limit - 1.0), limit, data, site)
+    assert not bool(below["stopped"])
+    tripped = latch_protective_stop(fields, jnp.float32(limit + 1.0), limit, data, site)
+    pose = np.concatenate([np.asarray(data.site_xpos[site]),
+                           np.asarray(matrix_to_rotation_6d(data.site_xmat[site])), [0.0]])
+    assert bool(tripped["stopped"])
+    np.testing.assert_allclose(np.asarray(tripped["stop_target"]), pose, atol=1e-6)
+    # later over-limit samples at another pose do not move the latched target
+    moved = data.replace(site_xpos=data.site_xpos + 0.1)
+    again = latch_protective_stop(tripped, jnp.float32(limit + 9.0), limit, moved, site)
+    np.testing.assert_array_equal(np.asarray(again["stop_target"]), np.asarray(tripped["stop_target"]))
+    action = jnp.arange(10.0)
+    np.testing.assert_array_equal(np.asarray(hold_if_stopped(below, action)), np.asarray(action))
+    np.testing.assert_array_equal(np.asarray(hold_if_stopped(tripped, action)), np.asarray(tripped["stop_target"]))
+
+
+@pytest.fixture(scope="module")
+def reset_state(task):
+    return jax.jit(task.reset)(jax.random.PRNGKey(5))
+
+
+def test_a_protective_stop_costs_success_not_the_ink_already_wiped(task, reset_state):
+    state = reset_state  # the eraser rests on the table, not held: with grasped_once it counts as put down
+    erased_all = dict(state.task, ink=jnp.zeros(task.cfg.ink_grid, bool), ink_ever=jnp.ones(task.cfg.ink_grid, bool),
+                      grasped_once=jnp.ones((), bool))
+    placed_ok = task.task_metrics(state.replace(task=erased_all))
+    stopped = task.task_metrics(state.replace(task=dict(erased_all, stopped=jnp.ones((), bool))))
+    assert float(placed_ok["score"]) == float(stopped["score"]) == 1.0
+    assert float(placed_ok["protective_stop"]) == 0.0 and float(placed_ok["success"]) == 1.0
+    assert float(stopped["protective_stop"]) == 1.0 and float(stopped["success"]) == 0.0
+
+
+def test_after_a_protective_stop_the_arm_ignores_its_commands(task, reset_state):
+    state = reset_state
+    here = task.tcp_target_of(state)
+    stopped = state.replace(task=dict(state.task, stopped=jnp.ones((), bool), stop_target=here))
+    away = here.at[:3].add(jnp.array([0.1, -0.1, 0.05]))
+    after = jax.jit(task.step)(stopped, away)
+    moved = np.linalg.norm(np.asarray(task.tcp_target_of(after)[:3] - here[:3]))
+    assert moved < 5e-3, moved
 
 
 def test_bad_names_and_options_raise():

@@ -47,6 +47,7 @@ class ExpertConfig:
     wipe_speed: Vec2 = (0.08, 0.11)
     turn_rate: float = 1.5  # rad/s
     press_depth: Vec2 = (0.0025, 0.0045)
+    board_clearance: float = 0.04  # pad bottom above the board's highest corner when carrying the eraser away
     grasp_heights: tuple[float, float, float] = (0.068, 0.054, 0.040)  # finger centre above pad bottom
     grasp_height_jitter: float = 0.003
     off_centre: Vec2 = (0.012, 0.02)  # |lateral| offset along the handle for the off-centre grasp
@@ -216,11 +217,21 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     tcp_hover, _ = _tcp_for_pad(task, pad_on_board(start_xy, cfg.hover), wipe_rot, believed_pos, believed_rot)
     tcp_press, _ = _tcp_for_pad(task, pad_on_board(jnp.where(sub == WIPE, path_xy, start_xy), es["depth"]),
                                 wipe_rot, believed_pos, believed_rot)
-    tcp_lift, _ = _tcp_for_pad(task, pad_on_board(path_xy, 0.06), wipe_rot, believed_pos, believed_rot)
+    # Leaving the board, the pad first rises clear of the board's highest corner: on a tilted board
+    # (wipe_general) a straight move towards the table would otherwise drag the pad through the board.
+    hx, hy, hz = c.board_half_size
+    corners = jnp.array([[sx * hx, sy * hy, hz] for sx in (-1, 1) for sy in (-1, 1)])
+    clear_z = jnp.max(board_pos[2] + corners @ board_rot[2]) + cfg.board_clearance
+    lift_pad = pad_on_board(path_xy, 0.06)
+    tcp_lift, _ = _tcp_for_pad(task, lift_pad.at[2].set(jnp.maximum(lift_pad[2], clear_z)), wipe_rot, believed_pos,
+                               believed_rot)
     place_rot = _rotz(es["place_yaw"])
-    place_xyz = jnp.concatenate([es["place_pos"], jnp.array([0.004])])
+    # The F/T expert has measured its grasp-height error where the pad met the board (the believed depth at
+    # first contact, along the eraser's axis); it corrects the put-down height by it. The others do not.
+    height_error = jnp.where(es["contact_found"], es["depth_contact"], 0.0) if cfg.grasp_knowledge == "ft" else 0.0
+    place_xyz = jnp.concatenate([es["place_pos"], jnp.array([0.004]) + height_error])
     tcp_place, tcp_place_rot = _tcp_for_pad(task, place_xyz, place_rot, believed_pos, believed_rot)
-    tcp_above_place = tcp_place + up * 0.08
+    tcp_above_place = tcp_place + up * jnp.maximum(0.08, clear_z - place_xyz[2])
 
     goal_pos = jnp.stack([grasp_point + up * 0.08, grasp_point, grasp_point, grasp_point + up * 0.12,
                           tcp_above_board, tcp_hover, tcp_press, tcp_press, tcp_lift, tcp_above_place, tcp_place,

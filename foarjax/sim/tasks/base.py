@@ -97,6 +97,25 @@ def pair_normal_force(data, geom_a, geom_b) -> jnp.ndarray:
     return jnp.sum(jnp.where(match & (contact.dist < 0), contact_normal_forces(data), 0.0))
 
 
+def protective_stop_fields() -> dict:
+    """Task-state fields of the arm's protective stop: ``stopped`` () bool, ``stop_target`` (10,) hold pose."""
+    return {"stopped": jnp.zeros((), bool), "stop_target": jnp.zeros(10)}
+
+
+def latch_protective_stop(task_state: dict, force: jnp.ndarray, limit: float, data, tcp_site: int) -> dict:
+    """The protective stop of a collaborative arm: once the contact ``force`` (N) exceeds ``limit`` the
+    task state records ``stopped`` and the TCP pose of that moment (gripper closed) as ``stop_target``."""
+    trip = (force > limit) & ~task_state["stopped"]
+    hold = jnp.concatenate([data.site_xpos[tcp_site], matrix_to_rotation_6d(data.site_xmat[tcp_site]), jnp.zeros(1)])
+    return dict(task_state, stopped=task_state["stopped"] | trip,
+                stop_target=jnp.where(trip, hold, task_state["stop_target"]))
+
+
+def hold_if_stopped(task_state: dict, action: jnp.ndarray) -> jnp.ndarray:
+    """(10,) the commanded target, or the stop pose once the protective stop has latched."""
+    return jnp.where(task_state["stopped"], task_state["stop_target"], action)
+
+
 def pair_touching(data, geom_a: int, geom_b: int) -> jnp.ndarray:
     """() bool: the two geoms have a contact with penetration (dist < 0)."""
     contact = data._impl.contact

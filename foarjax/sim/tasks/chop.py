@@ -31,7 +31,8 @@ from foarjax.sim.camera import CameraConfig
 from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig
 from foarjax.sim.scene import CONTROL_DT, SceneParts
-from foarjax.sim.tasks.base import State, Task, pair_normal_force
+from foarjax.sim.tasks.base import (State, Task, hold_if_stopped, latch_protective_stop, pair_normal_force,
+                                    protective_stop_fields)
 from foarjax.sim.tasks.peel import axial_coordinates
 from foarjax.sim.tasks.registry import replace_config
 
@@ -252,7 +253,7 @@ class ChopTask(Task):
             "cut": jnp.zeros((c.progress.num_bins,), bool),
             "edge_height": jnp.ones(()),  # at the last control step, for the resistance's damping term
             "in_rack": jnp.ones((), bool), "grasped_once": jnp.zeros((), bool), "placed": jnp.zeros((), bool),
-            "stopped": jnp.zeros((), bool), "stop_target": jnp.zeros(10), "max_board_force": jnp.zeros(()),
+            **protective_stop_fields(), "max_board_force": jnp.zeros(()),
             "colour_scale": 1.0 + c.colour_jitter * jax.random.uniform(keys[8], (4, 3), minval=-1.0, maxval=1.0),
         }
         target = jnp.concatenate([jnp.array([0.45, 0.0, 0.28]), matrix_to_rotation_6d(jnp.asarray(TCP_IN_GRIPPER,
@@ -304,17 +305,12 @@ class ChopTask(Task):
         along, lateral, edge = self.blade_on_pepper(data)
         force = pair_normal_force(data, self.blade_geom, self.board_geom)
         cut = register_cut(task_state["cut"], along, lateral, edge, force, c.progress)
-        trip = (force > c.protective_stop_force) & ~task_state["stopped"]
-        rot = data.site_xmat[self.robot.tcp_site]
-        hold = jnp.concatenate([data.site_xpos[self.robot.tcp_site], matrix_to_rotation_6d(rot), jnp.zeros(1)])
-        return dict(task_state, cut=cut, stopped=task_state["stopped"] | trip,
-                    stop_target=jnp.where(trip, hold, task_state["stop_target"]),
-                    max_board_force=jnp.maximum(task_state["max_board_force"], force))
+        task_state = latch_protective_stop(task_state, force, c.protective_stop_force, data, self.robot.tcp_site)
+        return dict(task_state, cut=cut, max_board_force=jnp.maximum(task_state["max_board_force"], force))
 
     def step(self, state: State, action: jnp.ndarray) -> State:
         """As ``Task.step``; after a protective stop the arm holds the pose where it stopped."""
-        action = jnp.where(state.task["stopped"], state.task["stop_target"], action)
-        state = super().step(state, action)
+        state = super().step(state, hold_if_stopped(state.task, action))
         hang_pos, _ = self.rack_pose(state.data)
         lifted = state.data.xpos[self.tool_body][2] > hang_pos[2] + self.cfg.lift_height
         grasped = state.task["grasped_once"] | (lifted & state.info["grasp_active"])

@@ -9,6 +9,11 @@ Progress model: a per-env boolean ink grid of ``ink_grid`` cells over the board'
 footprint, within ``erase_depth_tolerance`` of the face) while the pad–board normal force exceeds
 ``erase_force_threshold``. Metrics: erased fraction of all ink ever written, score 1 / 0.5 / 0 for
 erased >= ``full_threshold`` / >= ``partial_threshold`` / less (paper's fully / partially / not wiped).
+Pressing the eraser on the board or table harder than ``protective_stop_force`` trips the arm's
+protective stop (as in ``chop``): the arm holds still for the rest of the episode, ``success`` is lost
+and the ink left stays. A tool grasped 14 mm higher than assumed (the top grasp under the nominal-offset
+belief) presses 36-38 N and stops the robot; the experts that know the offset, or feel it with the F/T,
+press 12-21 N.
 
 ``wipe_general`` tilts and turns the board at random; its disturbances (``disturbance``) fire at
 ``disturb_time_s``: ``rewrite`` writes new random strokes, ``move`` slides and turns the board in its
@@ -30,7 +35,8 @@ from foarjax.sim.camera import CameraConfig
 from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig
 from foarjax.sim.scene import CONTROL_DT, SceneParts
-from foarjax.sim.tasks.base import State, Task, pair_normal_force
+from foarjax.sim.tasks.base import (State, Task, hold_if_stopped, latch_protective_stop, pair_normal_force,
+                                    protective_stop_fields)
 from foarjax.sim.tasks.registry import replace_config
 
 Vec2 = tuple[float, float]
@@ -77,6 +83,9 @@ class WipeConfig:
     # (the contact opens on a third of the 100 Hz samples at 0.004 s, same in MuJoCo C)
     felt_timeconst: float = 0.02
     erase_force_threshold: float = 2.0
+    # pressing the eraser on the board or the table harder than this trips the arm's protective stop (a
+    # collaborative arm's contact-force limit): the arm holds where it is for the rest of the episode
+    protective_stop_force: float = 30.0
     erase_depth_tolerance: float = 0.006
     full_threshold: float = 0.95
     partial_threshold: float = 0.10
@@ -214,7 +223,7 @@ class WipeTask(Task):
             "rewrite_key": k_rewrite,
             "colour_scale": 1.0 + c.colour_jitter * jax.random.uniform(k_colour, (3, 3), minval=-1.0, maxval=1.0),
             "eraser_z0": eraser_pos[2],
-            "grasped_once": jnp.zeros((), bool), "max_pad_force": jnp.zeros(()),
+            "grasped_once": jnp.zeros((), bool), "max_pad_force": jnp.zeros(()), **protective_stop_fields(),
         }
         home_rot = euler_to_matrix(jnp.array([0.0, 0.0, 0.0])) @ jnp.asarray(TCP_IN_GRIPPER, jnp.float32)
         target = jnp.concatenate([jnp.array([0.45, -0.05, 0.25]), matrix_to_rotation_6d(home_rot),
@@ -260,11 +269,15 @@ class WipeTask(Task):
     def update_progress(self, task_state, data):
         force = pair_normal_force(data, self.felt_geoms, self.board_geom)
         erased = self.erase_mask(data, force)
+        pressing = force + pair_normal_force(data, self.pad_geom, self.table_geom)
+        task_state = latch_protective_stop(task_state, pressing, self.cfg.protective_stop_force, data,
+                                           self.robot.tcp_site)
         return dict(task_state, ink=task_state["ink"] & ~erased,
-                    max_pad_force=jnp.maximum(task_state["max_pad_force"], force))
+                    max_pad_force=jnp.maximum(task_state["max_pad_force"], pressing))
 
     def step(self, state: State, action: jnp.ndarray) -> State:
-        state = super().step(state, action)
+        """As ``Task.step``; after a protective stop the arm holds the pose where it stopped."""
+        state = super().step(state, hold_if_stopped(state.task, action))
         lifted = state.data.xpos[self.tool_body][2] > state.task["eraser_z0"] + self.cfg.lift_height
         grasped = state.task["grasped_once"] | (lifted & state.info["grasp_active"])
         state = state.replace(task=dict(state.task, grasped_once=grasped))
@@ -282,7 +295,8 @@ class WipeTask(Task):
                 "score": score.astype(jnp.float32), "asr_grasp": state.task["grasped_once"].astype(jnp.float32),
                 "asr_wipe": (erased >= c.partial_threshold).astype(jnp.float32),
                 "placed": placed.astype(jnp.float32),
-                "success": ((score >= 1.0) & placed).astype(jnp.float32),
+                "protective_stop": state.task["stopped"].astype(jnp.float32),
+                "success": ((score >= 1.0) & placed & ~state.task["stopped"]).astype(jnp.float32),
                 "max_pad_force": state.task["max_pad_force"].astype(jnp.float32)}
 
     def paint(self, state, hit_points_world, geom_ids, base_rgb):
