@@ -58,6 +58,9 @@ np.savez(sys.argv[2], **arrays)
 def test_two_devices_match_one_device(tmp_path):
     seed = int(np.random.default_rng().integers(1 << 30))
     env = dict(os.environ)
+    # One step per mesh, so compiling dominates: LLVM's -O0 halves the compile and leaves the compared
+    # float32 results as they are (both meshes are compiled alike).
+    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
     env["PYTHONPATH"] = os.pathsep.join([os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                                          env.get("PYTHONPATH", "")])
     out = tmp_path / "result.npz"

@@ -13,8 +13,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_scaling_loss_curve_matches_one_device(tmp_path):
     out = tmp_path / "scaling.json"
-    env = dict(os.environ, XLA_FLAGS=" ".join((*CPU_XLA_FLAGS, "--xla_force_host_platform_device_count=4")),
-               JAX_PLATFORMS="cpu")
+    # The run is a few steps, so compiling dominates: LLVM's -O0 halves the compile (and changes no result
+    # checked here: both device counts are compiled alike, and the loss curve is float32 math either way).
+    flags = (*CPU_XLA_FLAGS, "--xla_force_host_platform_device_count=4", "--xla_backend_optimization_level=0")
+    env = dict(os.environ, XLA_FLAGS=" ".join(flags), JAX_PLATFORMS="cpu")
     cmd = [sys.executable, str(ROOT / "experiments/bench/scaling.py"), "--preset", "tiny", "--devices", "1,4",
            "--batch", "8", "--num-points", "256", "--curve-steps", "3", "--time-steps", "1", "--no-weak",
            "--out", str(out)]
