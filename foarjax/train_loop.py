@@ -318,7 +318,8 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
         state = restore_train_state(run_dir, like)
         log(f"resuming {run_dir} from step {int(state.step)}")
     else:
-        state = init_train_state(policy, cfgs.policy, cfgs.train)
+        # one compiled program: run op by op, the init of a FoAR-sized pytree takes tens of seconds on a CPU
+        state = jax.jit(lambda: init_train_state(policy, cfgs.policy, cfgs.train))()
     _truncate_metrics(paths.metrics, int(state.step))
     state = parallel.put_replicated(state, mesh)
     first_step = int(state.step)
