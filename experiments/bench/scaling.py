@@ -57,7 +57,7 @@ def _make_runner(args, num_devices: int, global_batch: int):
     make_batch = jax.jit(lambda i: synthetic_batch(jax.random.fold_in(jax.random.PRNGKey(7), i), pcfg, global_batch,
                                                    args.num_points),
                          out_shardings=parallel.batch_sharded(mesh))
-    state = parallel.put_replicated(init_train_state(pol, pcfg, tcfg), mesh)
+    state = parallel.put_replicated(jax.jit(lambda: init_train_state(pol, pcfg, tcfg))(), mesh)
 
     def step(state, index):
         state, metrics = train_step(state, make_batch(jnp.int32(index)))
