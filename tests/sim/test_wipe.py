@@ -13,7 +13,7 @@ from foarjax.geometry import euler_to_matrix, quat_to_matrix
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.robot import ctrl_from_target
 from foarjax.geometry import matrix_to_rotation_6d
-from foarjax.sim.tasks.base import State, hold_if_stopped, latch_protective_stop
+from foarjax.sim.tasks.base import State, hold_if_stopped, latch_protective_stop, protective_stop_fields
 
 TINY_CAMERA = CameraConfig(width=8, height=6)
 
@@ -177,7 +177,7 @@ def test_protective_stop_latches_once_and_holds_the_pose_of_that_moment(task, pl
     assert 0.0 < float(progress["max_pad_force"]) < task.cfg.protective_stop_force
     limit, site = task.cfg.protective_stop_force, task.robot.tcp_site
     data = state.data
-    fields = {"stopped": jnp.zeros((), bool), "stop_target": jnp.zeros(10)}
+    fields = protective_stop_fields()
     below = latch_protective_stop(fields, jnp.float32(limit - 1.0), limit, data, site)
     assert not bool(below["stopped"])
     tripped = latch_protective_stop(fields, jnp.float32(limit + 1.0), limit, data, site)
