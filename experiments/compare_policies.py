@@ -31,6 +31,7 @@ from foarjax import evaluate as ev
 from foarjax import run_artifacts as artifacts
 from foarjax import train_loop
 from foarjax.atomic_io import write_json_atomic, write_text_atomic
+from foarjax.demos import parse_resolution
 
 TABLE_METRICS = ("score", "success", "asr_grasp")
 
@@ -63,10 +64,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error("--policies: give at least one policy")
     if args.demo_camera is not None:
         try:
-            width, height = (int(v) for v in args.demo_camera.lower().split("x"))
-        except ValueError:
-            parser.error(f"--demo-camera: expected WxH such as 64x48, got {args.demo_camera!r}")
-        args.demo_camera = (width, height)
+            args.demo_camera = parse_resolution(args.demo_camera)
+        except ValueError as err:
+            parser.error(f"--demo-camera: {err}")
     return args
 
 

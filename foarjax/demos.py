@@ -26,6 +26,17 @@ TASKS = ("wipe", "wipe_general", "peel", "chop")
 DISTURBANCES = ("none", "rewrite", "move", "both")
 
 
+def parse_resolution(text: str) -> tuple[int, int]:
+    """'64x48' -> (64, 48): a camera resolution WxH in positive integers."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        width = height = 0
+    if width < 1 or height < 1:
+        raise ValueError(f"expected WxH with positive integers, e.g. 64x48; got {text!r}")
+    return width, height
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="python -m foarjax.demos",
@@ -59,12 +70,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         parser.error(f"--disturbance {args.disturbance} applies to wipe_general only, not {args.task}")
     if args.camera is not None:
         try:
-            width, height = (int(v) for v in args.camera.lower().split("x"))
-            if width < 1 or height < 1:
-                raise ValueError
+            args.camera = parse_resolution(args.camera)
         except ValueError:
             parser.error(f"--camera expects WxH with positive integers, e.g. 64x48; got {args.camera!r}")
-        args.camera = (width, height)
     args.out = args.out or os.path.join("data", args.task)
     args.batch = min(args.batch or 8, args.num)
     return args

@@ -11,7 +11,6 @@ timed up to ``--max-render-envs`` envs. Prints one line per measurement and writ
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -21,6 +20,7 @@ import jax
 import numpy as np
 
 import foarjax.sim as sim
+from foarjax.atomic_io import write_json_atomic
 from foarjax.sim.experts import get_expert
 from foarjax.sim.rollout import keys_from_seeds
 from foarjax.sim.scene import SUBSTEPS
@@ -82,10 +82,7 @@ def main() -> None:
     rows = [r for name in args.tasks.split(",") for r in bench_task(name, envs, args.reps, args.max_render_envs,
                                                                     args.threads)]
     if args.out:
-        tmp = f"{args.out}.tmp-{os.getpid()}"
-        with open(tmp, "w") as f:
-            json.dump({"device": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows}, f, indent=1)
-        os.replace(tmp, args.out)
+        write_json_atomic(args.out, {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "rows": rows})
 
 
 if __name__ == "__main__":
