@@ -57,11 +57,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     parser.add_argument("--no-preview", action="store_true", help="skip the PNG/PLY previews")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--steps-per-call", type=int, default=None, metavar="K",
+                        help="control steps per jitted call (default: the whole episode in one call; "
+                             "docs/performance.md says when chunks are faster)")
     args = parser.parse_args(argv)
     if args.task not in TASKS:
         parser.error(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
     if args.num < 1:
         parser.error(f"--num must be >= 1, got {args.num}")
+    if args.steps_per_call is not None and args.steps_per_call < 1:
+        parser.error(f"--steps-per-call must be >= 1, got {args.steps_per_call}")
     if args.batch is not None and args.batch < 1:
         parser.error(f"--batch must be >= 1, got {args.batch}")
     if args.max_steps is not None and args.max_steps < 1:
@@ -105,8 +110,8 @@ def stream_batches(rollout, seeds, batch: int, writer, *, progress: bool = True,
     episodes (with their ``seed``) into ``writer``; returns timing, per-episode ``success``/``score``
     and the number of env-steps run (``lane_steps``, padding included).
 
-    ``rollout``: jittable ``keys (B, 2) -> dict of stacked episode arrays``; the key of seed s is
-    ``foarjax.sim.rollout.keys_from_seeds([s])``.
+    ``rollout``: a ``make_collector`` loop or any jittable ``keys (B, 2) -> dict of stacked episode
+    arrays``; the key of seed s is ``foarjax.sim.rollout.keys_from_seeds([s])``.
     """
     import jax
     import jax.numpy as jnp
@@ -118,7 +123,10 @@ def stream_batches(rollout, seeds, batch: int, writer, *, progress: bool = True,
     seeds = np.asarray(seeds, np.int64)
     keys, num = keys_from_seeds(seeds), seeds.shape[0]
     start = time.perf_counter()
-    compiled = jax.jit(rollout).lower(keys[:batch]).compile()
+    if hasattr(rollout, "compile"):  # a ChunkedLoop compiles its own pieces
+        compiled = rollout.compile(keys[:batch])
+    else:
+        compiled = jax.jit(rollout).lower(keys[:batch]).compile()
     compile_s = time.perf_counter() - start
     successes, scores, metrics, run_s, lane_steps = [], [], {}, 0.0, 0
     with tqdm(total=num, unit="demo", disable=not progress, desc=desc) as bar:
@@ -151,19 +159,20 @@ def generate(args) -> dict:
 
     from foarjax.config import to_dict
     from foarjax.data import DatasetWriter, validate_dataset
-    from foarjax.sim.rollout import make_episode_fn
+    from foarjax.sim.rollout import make_collector
     from foarjax.sim.scene import SUBSTEPS
 
     task = build_task(args)
     generator_config = {
         "command": "python -m foarjax.demos", "task": args.task, "num": args.num, "seed": args.seed,
         "batch": args.batch, "render": not args.no_render, "disturbance": args.disturbance,
-        "max_steps": args.max_steps, "task_config": to_dict(task.cfg), "versions": _versions(),
+        "max_steps": args.max_steps, "steps_per_call": args.steps_per_call, "task_config": to_dict(task.cfg),
+        "versions": _versions(),
     }
     with DatasetWriter(args.out, task=args.task, generator_config=generator_config,
                        overwrite=args.overwrite) as writer:
         steps = min(args.max_steps or task.cfg.episode_steps, task.cfg.episode_steps)
-        rollout = jax.vmap(make_episode_fn(task, render=not args.no_render, steps=steps))
+        rollout = make_collector(task, render=not args.no_render, steps=steps, steps_per_call=args.steps_per_call)
         run = stream_batches(rollout, episode_seeds(args.seed, args.num), args.batch, writer,
                              progress=not args.quiet, desc=f"{args.task} demos")
     meta = validate_dataset(args.out, expected_task=args.task)

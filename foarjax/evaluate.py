@@ -5,8 +5,8 @@
     out = run(episode_keys(eval_cfg.seed, eval_cfg.episodes)[:eval_cfg.batch])
     out["metrics"]["score"]          # (B,) the task's score per episode
 
-One jitted function per batch shape: a ``lax.scan`` over control steps (10 Hz) whose body works on all
-environments at once (``vmap`` of the task). At every ``inference_every``-th step a ``lax.cond`` on the
+One compiled loop per batch shape: a ``lax.scan`` over control steps (10 Hz), as one jitted call or as
+chunks of steps (``EvalConfig.steps_per_call``), whose body works on all environments at once (``vmap`` of the task). At every ``inference_every``-th step a ``lax.cond`` on the
 scalar step counter renders RGB-D, builds the observation, samples the policy and feeds Algorithm 1
 (``foarjax.control.on_inference``); the other steps skip all of that. Every step pops the ensemble
 buffers (``control_tick``), holds the previous target where no chunk covers the step, runs 50 MJX
@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from foarjax.chunked_loop import ChunkedLoop
 from foarjax.control import Controller, ReactiveConfig, control_tick, init_controller, on_inference, should_infer
 from foarjax.data.normalize import unnormalize_actions
 from foarjax.data.pipeline import build_observation, ft_to_camera
@@ -52,6 +53,7 @@ class EvalConfig:
     RGB frames (at inference steps, what the policy saw) are returned. inference_dtype: the policy's
     compute dtype at evaluation (None: the trained one). tare_thresholds: subtract the reset reading
     before Algorithm 1's force/torque thresholds. record_ft: also return every camera-frame F/T sample.
+    steps_per_call: control steps per jitted call (None: the whole episode in one call).
     """
 
     episodes: int = 4
@@ -64,6 +66,7 @@ class EvalConfig:
     inference_dtype: Optional[Literal["float32", "bfloat16"]] = None
     tare_thresholds: bool = True
     record_ft: bool = False
+    steps_per_call: Optional[int] = None
 
     def __post_init__(self):
         if self.episodes < 1 or self.batch < 1:
@@ -72,6 +75,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.max_steps must be >= 1 or None, got {self.max_steps}")
         if self.disturbance not in DISTURBANCES:
             raise ValueError(f"EvalConfig.disturbance: unknown {self.disturbance!r}; known: {list(DISTURBANCES)}")
+        if self.steps_per_call is not None and self.steps_per_call < 1:
+            raise ValueError(f"EvalConfig.steps_per_call must be >= 1 or None, got {self.steps_per_call}")
         if self.video_episodes < 0:
             raise ValueError(f"EvalConfig.video_episodes must be >= 0, got {self.video_episodes}")
         if self.inference_dtype not in (None, "float32", "bfloat16"):
@@ -184,8 +189,9 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
     world target, valid (a chunk covered the step), shifted, use_contact, progress; inferred (T,) bool.
     frames: (B_v, F, H, W, 3) uint8 for the first ``video_episodes`` envs; inference_count () int32;
     ft_history: (B, T_o, 6) final history (camera frame, N, N·m); ft_samples (B, T, 10, 6) with record_ft.
-    ``run.lower(keys)`` lowers the jitted function (``.compile()`` it to time the compile); ``run.weights``
-    are the (params, model_state) it takes first.
+    ``run.compile(keys)`` compiles ahead for that batch shape and returns ``compiled(params, model_state,
+    keys)``; ``run.weights`` are the (params, model_state) it takes first. With ``eval_cfg.steps_per_call``
+    the scan runs as several jitted calls of that many steps (``foarjax.chunked_loop``).
     """
     policy_cfg = trained.policy_cfg
     if eval_cfg.inference_dtype is not None:
@@ -250,7 +256,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
             record["ft_samples"] = ft_camera
         return carry, record
 
-    def episodes(params, model_state, keys):
+    def init(params, model_state, keys):
         batch = keys.shape[0]
         split = jax.vmap(jax.random.split)(keys)
         reset_keys, render_keys = split[:, 0], split[:, 1]
@@ -266,11 +272,15 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
             action_fault=jnp.zeros((batch,), bool),
             frames=jnp.zeros((num_frames, videos, cam_cfg.height, cam_cfg.width, 3), jnp.uint8),
             inferences=jnp.zeros((), jnp.int32))
-        weights = (params, model_state)
-        carry, traj = jax.lax.scan(lambda c, t: control_step(c, t, weights, render_keys, policy_key), carry,
-                                   jnp.arange(num_steps))
+        return carry, ((params, model_state), render_keys, policy_key)
+
+    def body(carry, t, extras):
+        return control_step(carry, t, *extras)
+
+    def finish(carry, traj, extras, params, model_state, keys):
         metrics = dict(jax.vmap(task.metrics)(carry.states), ft_fault=carry.ft_fault.astype(jnp.float32),
                        action_fault=carry.action_fault.astype(jnp.float32))
+        traj = dict(traj)
         inferred = traj.pop("inferred")
         trajectory = {k: jnp.swapaxes(v, 0, 1) for k, v in traj.items() if k != "ft_samples"}
         trajectory["inferred"] = inferred
@@ -280,15 +290,18 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
             out["ft_samples"] = jnp.swapaxes(traj["ft_samples"], 0, 1)
         return out
 
-    jitted = jax.jit(episodes)
+    loop = ChunkedLoop(init, body, finish, num_steps=num_steps, steps_per_call=eval_cfg.steps_per_call)
 
-    def run(keys: jnp.ndarray) -> dict:
+    def check_keys(keys):
         keys = jnp.asarray(keys)
         if keys.ndim != 2 or keys.shape[1] != 2 or keys.shape[0] < 1:
             raise ValueError(f"keys: expected shape (B, 2) with B >= 1 (jax.random.split(key, B)), got {keys.shape}")
-        return jitted(trained.params, trained.model_state, keys)
+        return keys
 
-    run.lower = lambda keys: jitted.lower(trained.params, trained.model_state, jnp.asarray(keys))
+    def run(keys: jnp.ndarray) -> dict:
+        return loop(trained.params, trained.model_state, check_keys(keys))
+
+    run.compile = lambda keys: loop.compile(trained.params, trained.model_state, check_keys(keys))
     run.weights = (trained.params, trained.model_state)
     run.num_steps = num_steps
     run.policy_cfg = policy_cfg
@@ -308,7 +321,7 @@ def evaluate(task, trained, eval_cfg: EvalConfig, *, progress: Optional[Callable
     num_batches = -(-eval_cfg.episodes // batch)
     keys = episode_keys(eval_cfg.seed, num_batches * batch)
     start = time.perf_counter()
-    compiled = run.lower(keys[:batch]).compile()
+    compiled = run.compile(keys[:batch])
     compile_s = time.perf_counter() - start
     results = []
     start = time.perf_counter()

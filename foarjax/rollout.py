@@ -50,8 +50,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="do not subtract the reset reading before Algorithm 1's force/torque thresholds")
     parser.add_argument("--out", default=None, help="output folder (default <run>/eval_<timestamp>)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--steps-per-call", type=int, default=None, metavar="K",
+                        help="control steps per jitted call (default: the whole episode in one call; "
+                             "docs/performance.md says when chunks are faster)")
     args = parser.parse_args(argv)
-    for name in ("episodes", "batch", "max_steps"):
+    for name in ("episodes", "batch", "max_steps", "steps_per_call"):
         value = getattr(args, name)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
@@ -93,7 +96,7 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     eval_cfg = ev.EvalConfig(episodes=args.episodes, batch=min(batch, args.episodes), max_steps=args.max_steps,
                              reactive=ev.reactive_config(args.reactive), disturbance=args.disturbance,
                              seed=args.seed, video_episodes=min(args.videos, batch), inference_dtype=args.dtype,
-                             tare_thresholds=not args.no_tare)
+                             tare_thresholds=not args.no_tare, steps_per_call=args.steps_per_call)
     task = ev.make_eval_task(trained, eval_cfg)
     out_dir = args.out or os.path.join(_run_folder(ckpt), "eval_" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     os.makedirs(out_dir, exist_ok=True)

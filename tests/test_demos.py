@@ -78,6 +78,7 @@ def test_batches_do_not_change_the_episodes(tmp_path):
 def test_argument_errors(capsys):
     for argv, message in [(["--task", "mop"], "unknown task 'mop'"), (["--num", "0"], "--num must be >= 1"),
                           (["--camera", "64by48"], "--camera expects WxH"),
+                          (["--steps-per-call", "0"], "--steps-per-call must be >= 1"),
                           (["--task", "peel", "--disturbance", "move"], "applies to wipe_general only")]:
         with pytest.raises(SystemExit):
             demos.parse_args(argv)

@@ -97,6 +97,17 @@ def test_shapes_and_finite_metrics(reactive_run):
     assert out["metrics"]["ft_fault"].tolist() == [0, 0] and out["metrics"]["action_fault"].tolist() == [0, 0]
 
 
+def test_chunked_loop_equals_one_call(trained, reactive_run):
+    """Steps issued as jitted chunks of 9 and 8 (the step clock crosses a chunk between inferences)."""
+    cfg = EvalConfig(episodes=2, batch=2, max_steps=STEPS, video_episodes=1, record_ft=True, steps_per_call=9)
+    out = jax.device_get(make_closed_loop(PEEL, trained, cfg)(episode_keys(0, 2)))
+    flat_whole, flat_chunked = jax.tree_util.tree_leaves_with_path(reactive_run), jax.tree.leaves(out)
+    assert len(flat_whole) == len(flat_chunked)
+    for (path, whole), chunked in zip(flat_whole, flat_chunked):
+        np.testing.assert_allclose(np.asarray(chunked, np.float64), np.asarray(whole, np.float64), atol=1e-5,
+                                   err_msg=jax.tree_util.keystr(path))
+
+
 def test_inference_exactly_every_eighth_step(reactive_run):
     inferred = reactive_run["trajectory"]["inferred"]
     assert np.flatnonzero(inferred).tolist() == [0, 8, 16]

@@ -98,5 +98,9 @@ def test_cli_default_needs_a_latest_run(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert rollout.main(["--quiet"]) == 2
     assert "no LATEST file" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        rollout.parse_args(["--episodes", "0"])
+    for argv, message in [(["--episodes", "0"], "--episodes must be >= 1"),
+                          (["--steps-per-call", "0"], "--steps-per-call must be >= 1")]:
+        with pytest.raises(SystemExit):
+            rollout.parse_args(argv)
+        assert message in capsys.readouterr().err
+    assert rollout.parse_args(["--steps-per-call", "5"]).steps_per_call == 5

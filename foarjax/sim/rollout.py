@@ -1,4 +1,5 @@
-"""Batched expert rollouts: one jitted function, ``lax.scan`` over T_max control steps, vmapped over seeds.
+"""Batched expert rollouts: ``lax.scan`` over T_max control steps of all seeds at once (vmapped), jitted as
+one call or as chunks of steps (``foarjax.chunked_loop``).
 
 Per control step t the episode records the observation *before* the action (RGB-D, TCP pose, width), the
 action the expert sends at t (converted to the camera frame, as the dataset stores it), the expert phase,
@@ -16,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from foarjax.checks import check_array
+from foarjax.chunked_loop import ChunkedLoop
 from foarjax.geometry import matrix_to_rotation_6d, rotation_6d_to_matrix
 from foarjax.sim.camera import camera_intrinsics, camera_to_world
 from foarjax.sim.experts import get_expert
@@ -47,40 +49,49 @@ def camera_target_to_world(target: jnp.ndarray, cam_to_world: jnp.ndarray) -> jn
     return jnp.concatenate([pos, matrix_to_rotation_6d(rot), target[..., 9:]], axis=-1)
 
 
-def make_episode_fn(task, *, render: bool = True, expert_overrides: dict | None = None, steps: int | None = None):
-    """A pure function ``key (2,) -> episode dict`` for one env (vmap and jit it)."""
-    expert = get_expert(task.name)
-    expert_cfg = expert.default_expert_config()
-    if expert_overrides:
-        names = {f.name for f in dataclasses.fields(expert_cfg)}
-        unknown = sorted(set(expert_overrides) - names)
+def _expert_config(expert, task_name: str, overrides: dict | None):
+    cfg = expert.default_expert_config()
+    if overrides:
+        names = {f.name for f in dataclasses.fields(cfg)}
+        unknown = sorted(set(overrides) - names)
         if unknown:
-            raise ValueError(f"unknown expert option(s) {unknown} for {task.name}; known: {sorted(names)}")
-        expert_cfg = dataclasses.replace(expert_cfg, **expert_overrides)
+            raise ValueError(f"unknown expert option(s) {unknown} for {task_name}; known: {sorted(names)}")
+        cfg = dataclasses.replace(cfg, **overrides)
+    return cfg
+
+
+def make_collector(task, *, render: bool = True, expert_overrides: dict | None = None, steps: int | None = None,
+                   steps_per_call: int | None = None) -> ChunkedLoop:
+    """The batched expert rollout ``keys (E, 2) -> episodes`` as a ``ChunkedLoop`` (call it; keep it to reuse
+    its compilation; ``.compile(keys)`` compiles ahead). steps: T_max (default the task's
+    ``episode_steps``); steps_per_call: control steps per jitted call (None: the whole episode in one)."""
+    expert = get_expert(task.name)
+    expert_cfg = _expert_config(expert, task.name, expert_overrides)
     num_steps = int(steps or task.cfg.episode_steps)
     cam_to_world = camera_to_world(task.cfg.camera)
 
-    def episode(key):
+    def init_one(key):
         reset_key, expert_key, render_key = jax.random.split(key, 3)
         state = task.reset(reset_key)
-        es = expert.init_expert(expert_key, task, state, expert_cfg)
+        return (state, expert.init_expert(expert_key, task, state, expert_cfg)), render_key
 
-        def control_step(carry, t):
-            state, es = carry
-            action, es, phase = expert.expert_action(task, es, state, expert_cfg)
-            pos, rot = state.data.site_xpos[task.robot.tcp_site], state.data.xquat[task.robot.gripper_body]
-            obs = {"ee_pos": pos, "ee_quat": _quat_mul(rot, TCP_QUAT_IN_GRIPPER),
-                   "gripper_width": state.data.qpos[task.robot.qpos_adr[6]] + state.data.qpos[task.robot.qpos_adr[7]]}
-            if render:
-                rgb, depth = task.render(state, jax.random.fold_in(render_key, t))
-                obs["rgb"] = rgb
-                obs["depth"] = jnp.round(jnp.clip(depth, 0.0, 65.535) * 1000.0).astype(jnp.uint16)
-            state = task.step(state, action)
-            out = dict(obs, action=world_target_to_camera(action, cam_to_world), phase=phase,
-                       progress=state.metrics["progress"], ft=task.ft_reading(state), ft_sensor_quat=state.ft_quat)
-            return (state, es), out
+    def step_one(carry, t, render_key):
+        state, es = carry
+        action, es, phase = expert.expert_action(task, es, state, expert_cfg)
+        pos, rot = state.data.site_xpos[task.robot.tcp_site], state.data.xquat[task.robot.gripper_body]
+        obs = {"ee_pos": pos, "ee_quat": _quat_mul(rot, TCP_QUAT_IN_GRIPPER),
+               "gripper_width": state.data.qpos[task.robot.qpos_adr[6]] + state.data.qpos[task.robot.qpos_adr[7]]}
+        if render:
+            rgb, depth = task.render(state, jax.random.fold_in(render_key, t))
+            obs["rgb"] = rgb
+            obs["depth"] = jnp.round(jnp.clip(depth, 0.0, 65.535) * 1000.0).astype(jnp.uint16)
+        state = task.step(state, action)
+        out = dict(obs, action=world_target_to_camera(action, cam_to_world), phase=phase,
+                   progress=state.metrics["progress"], ft=task.ft_reading(state), ft_sensor_quat=state.ft_quat)
+        return (state, es), out
 
-        (state, es), traj = jax.lax.scan(control_step, (state, es), jnp.arange(num_steps))
+    def finish_one(carry, traj):
+        state, es = carry
         done = traj["phase"] == 3
         length = jnp.where(jnp.any(done), jnp.argmax(done) + 1, num_steps).astype(jnp.int32)
         ft_time = ((jnp.arange(num_steps * FT_PER_CONTROL) + 1) * (CONTROL_DT / FT_PER_CONTROL)).astype(jnp.float32)
@@ -97,12 +108,16 @@ def make_episode_fn(task, *, render: bool = True, expert_overrides: dict | None 
         episode["grasp_kind"] = es.get("grasp_kind", jnp.int32(-1))
         return episode
 
-    return episode
+    def init(keys):
+        return jax.vmap(init_one)(keys)
 
+    def body(carry, t, render_keys):
+        return jax.vmap(step_one, in_axes=(0, None, 0))(carry, t, render_keys)
 
-def make_collector(task, *, render: bool = True, expert_overrides: dict | None = None, steps: int | None = None):
-    """The jitted, vmapped rollout ``keys (E, 2) -> episodes``; keep it to reuse its compilation."""
-    return jax.jit(jax.vmap(make_episode_fn(task, render=render, expert_overrides=expert_overrides, steps=steps)))
+    def finish(carry, outputs, render_keys, keys):
+        return jax.vmap(finish_one)(carry, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), outputs))
+
+    return ChunkedLoop(init, body, finish, num_steps=num_steps, steps_per_call=steps_per_call)
 
 
 def collect_expert_episodes(task, keys, *, render: bool = True, expert_overrides: dict | None = None,
