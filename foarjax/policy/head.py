@@ -15,7 +15,8 @@ def init_action_head(key, cfg: PolicyConfig, cond_dim: int) -> dict:
     return init_unet1d(key, cfg.head_config(cond_dim))
 
 
-def _denoiser(params: dict, cfg: PolicyConfig, cond: jax.Array):
+def denoiser(params: dict, cfg: PolicyConfig, cond: jax.Array):
+    """``eps_hat(x_t (B, T_a, action_dim), t (B,) int32)`` of the head for observation features ``cond``."""
     unet_cfg = cfg.head_config(cond.shape[-1])
     dtype = jnp.dtype(cfg.compute_dtype)
     return lambda x_t, t: unet1d(params, unet_cfg, x_t.astype(dtype), t, cond.astype(dtype))
@@ -23,10 +24,10 @@ def _denoiser(params: dict, cfg: PolicyConfig, cond: jax.Array):
 
 def action_loss(params: dict, cfg: PolicyConfig, cond: jax.Array, actions: jax.Array, key) -> jax.Array:
     """Epsilon-prediction MSE (scalar float32) for target chunks ``actions`` (B, T_a, action_dim)."""
-    return diffusion.ddpm_loss(cfg.diffusion, _denoiser(params, cfg, cond), actions.astype(jnp.float32), key)
+    return diffusion.ddpm_loss(cfg.diffusion, denoiser(params, cfg, cond), actions.astype(jnp.float32), key)
 
 
 def sample_actions(params: dict, cfg: PolicyConfig, cond: jax.Array, key) -> jax.Array:
     """DDIM from x_T ~ N(0, I) -> (B, T_a, action_dim) float32, every value in [-clip_sample, clip_sample]."""
     x_T = jax.random.normal(key, (cond.shape[0], cfg.action_horizon, cfg.action_dim), jnp.float32)
-    return diffusion.ddim_sample(cfg.diffusion, _denoiser(params, cfg, cond), x_T)
+    return diffusion.ddim_sample(cfg.diffusion, denoiser(params, cfg, cond), x_T)
