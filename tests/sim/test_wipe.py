@@ -12,6 +12,7 @@ import foarjax.sim as sim
 from foarjax.geometry import euler_to_matrix, quat_to_matrix
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.robot import ctrl_from_target
+from foarjax.sim.rollout import collect_expert_episodes, keys_from_seeds
 from foarjax.geometry import matrix_to_rotation_6d
 from foarjax.sim.tasks.base import State, hold_if_stopped, latch_protective_stop, protective_stop_fields
 
@@ -228,3 +229,13 @@ def test_bad_names_and_options_raise():
     with pytest.raises(ValueError, match="wipe_general"):
         sim.make("wipe", disturbance="move")
     assert dataclasses.replace(sim.make("wipe_general").cfg).general
+
+
+def test_the_expert_carries_the_eraser_over_a_raised_board_edge():
+    """wipe_general seed 25: the board's near edge is raised (normal (-0.34, 0.33, 0.88)); carried in at the
+    old fixed lift height, the tilted pad struck that edge at 31 N and tripped the protective stop before wiping."""
+    task = sim.make("wipe_general", camera=TINY_CAMERA)
+    episode = collect_expert_episodes(task, keys_from_seeds([25]), render=False)
+    assert float(episode["metric_protective_stop"][0]) == 0.0
+    assert float(episode["metric_max_pad_force"][0]) < task.cfg.protective_stop_force
+    assert bool(episode["success"][0])

@@ -47,7 +47,9 @@ class ExpertConfig:
     wipe_speed: Vec2 = (0.08, 0.11)
     turn_rate: float = 1.5  # rad/s
     press_depth: Vec2 = (0.0025, 0.0045)
-    board_clearance: float = 0.04  # pad bottom above the board's highest corner when carrying the eraser away
+    board_clearance: float = 0.04  # pad above the board's plane carrying the eraser in, above its highest corner away
+    lift_rise: float = 0.12  # TCP rise after grasping (more where the board's plane is higher at the eraser)
+    slow_lift: float = 0.03  # the first part of the lift runs at the approach speed, the rest at the free speed
     grasp_heights: tuple[float, float, float] = (0.068, 0.054, 0.040)  # finger centre above pad bottom
     grasp_height_jitter: float = 0.003
     off_centre: Vec2 = (0.012, 0.02)  # |lateral| offset along the handle for the off-centre grasp
@@ -215,6 +217,16 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     tcp_above_board, tcp_board_rot = _tcp_for_pad(task, pad_on_board(start_xy, 0.06), wipe_rot, believed_pos,
                                                   believed_rot)
     tcp_hover, _ = _tcp_for_pad(task, pad_on_board(start_xy, cfg.hover), wipe_rot, believed_pos, believed_rot)
+    # Carrying the eraser in, the pad first rises above the board's top plane, extended beyond the board, by
+    # ``board_clearance`` plus the most a level pad's corner reaches below its centre across that plane. The
+    # carry then runs between two poses above that plane (the lift and ``tcp_above_board``), so it stays
+    # above it and cannot strike the board; a board whose near edge is raised (wipe_general) was hit there.
+    pad_reach = jnp.hypot(c.pad_half_size[0], c.pad_half_size[1]) * jnp.linalg.norm(normal[:2])
+    plane_z = board_top[2] - normal[:2] @ (grasp_point[:2] - board_top[:2]) / normal[2]
+    believed_pad_below_tcp = -task.robot_cfg.tcp_depth - (believed_pos + believed_rot @ jnp.array(
+        [0.0, 0.0, -c.pad_half_size[2]]))[2]
+    carry_pad_z = plane_z + (cfg.board_clearance + pad_reach) / normal[2]
+    lift = jnp.maximum(cfg.lift_rise, carry_pad_z + believed_pad_below_tcp - grasp_point[2])
     tcp_press, _ = _tcp_for_pad(task, pad_on_board(jnp.where(sub == WIPE, path_xy, start_xy), es["depth"]),
                                 wipe_rot, believed_pos, believed_rot)
     # Leaving the board, the pad first rises clear of the board's highest corner: on a tilted board
@@ -233,13 +245,15 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     tcp_place, tcp_place_rot = _tcp_for_pad(task, place_xyz, place_rot, believed_pos, believed_rot)
     tcp_above_place = tcp_place + up * jnp.maximum(0.08, clear_z - place_xyz[2])
 
-    goal_pos = jnp.stack([grasp_point + up * 0.08, grasp_point, grasp_point, grasp_point + up * 0.12,
+    goal_pos = jnp.stack([grasp_point + up * 0.08, grasp_point, grasp_point, grasp_point + up * lift,
                           tcp_above_board, tcp_hover, tcp_press, tcp_press, tcp_lift, tcp_above_place, tcp_place,
                           tcp_place, tcp_place + up * 0.1, tcp_place + up * 0.1])
     goal_rot = jnp.stack([grasp_rot] * 4 + [tcp_board_rot] * 5 + [tcp_place_rot] * 5)
     goal_width = jnp.array([open_width, open_width, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, open_width,
                             open_width, open_width])
-    speed = jnp.stack([es["free_speed"], es["approach_speed"], es["approach_speed"], es["approach_speed"],
+    # the lift leaves the table slowly, then speeds up: over a raised board edge the pad rises up to ~34 cm
+    lift_speed = jnp.where(es["target"][2] > grasp_point[2] + cfg.slow_lift, es["free_speed"], es["approach_speed"])
+    speed = jnp.stack([es["free_speed"], es["approach_speed"], es["approach_speed"], lift_speed,
                        es["free_speed"], es["approach_speed"], jnp.inf, jnp.inf, es["approach_speed"],
                        es["free_speed"], es["approach_speed"], es["approach_speed"], es["approach_speed"],
                        es["approach_speed"]])
