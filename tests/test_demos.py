@@ -122,8 +122,9 @@ def test_ascii_ply_without_open3d(tmp_path, monkeypatch):
     np.testing.assert_array_equal(values[:, 3:], colours)
 
 
-@pytest.mark.slow  # traces the wipe rollout twice and compiles it once (the second run reads the cache)
+@pytest.mark.slow  # compiles the wipe rollout as one call and as calls of 2 steps
 def test_tiny_end_to_end_run_is_valid_and_bit_identical(tmp_path, capsys, monkeypatch):
+    """Run "b" issues the steps as two jitted calls of 2 (--steps-per-call) and must write the same bytes."""
     monkeypatch.setenv("FOARJAX_CACHE_DIR", str(tmp_path / "jax_cache"))  # the second run compiles from it
     from foarjax.data import open_dataset, validate_dataset
 
@@ -133,7 +134,7 @@ def test_tiny_end_to_end_run_is_valid_and_bit_identical(tmp_path, capsys, monkey
     assert demos.main(argv + ["--out", str(tmp_path / "a")]) == 0
     table = capsys.readouterr().out
     assert "expert ASR" in table and "physics steps/s" in table and "compile (s)" in table
-    assert demos.main(argv + ["--out", str(tmp_path / "b"), "--no-preview"]) == 0
+    assert demos.main(argv + ["--out", str(tmp_path / "b"), "--no-preview", "--steps-per-call", "2"]) == 0
     meta_a = validate_dataset(tmp_path / "a", expected_task="wipe")
     meta_b = validate_dataset(tmp_path / "b", expected_task="wipe")
     assert meta_a["checksums"] == meta_b["checksums"]

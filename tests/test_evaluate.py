@@ -97,17 +97,6 @@ def test_shapes_and_finite_metrics(reactive_run):
     assert out["metrics"]["ft_fault"].tolist() == [0, 0] and out["metrics"]["action_fault"].tolist() == [0, 0]
 
 
-def test_chunked_loop_equals_one_call(trained, reactive_run):
-    """Steps issued as jitted chunks of 9 and 8 (the step clock crosses a chunk between inferences)."""
-    cfg = EvalConfig(episodes=2, batch=2, max_steps=STEPS, video_episodes=1, record_ft=True, steps_per_call=9)
-    out = jax.device_get(make_closed_loop(PEEL, trained, cfg)(episode_keys(0, 2)))
-    flat_whole, flat_chunked = jax.tree_util.tree_leaves_with_path(reactive_run), jax.tree.leaves(out)
-    assert len(flat_whole) == len(flat_chunked)
-    for (path, whole), chunked in zip(flat_whole, flat_chunked):
-        np.testing.assert_allclose(np.asarray(chunked, np.float64), np.asarray(whole, np.float64), atol=1e-5,
-                                   err_msg=jax.tree_util.keystr(path))
-
-
 def test_inference_exactly_every_eighth_step(reactive_run):
     inferred = reactive_run["trajectory"]["inferred"]
     assert np.flatnonzero(inferred).tolist() == [0, 8, 16]
@@ -185,12 +174,15 @@ def test_chunk_camera_world_round_trip_and_reference():
 
 @pytest.mark.parametrize("switch", ["off", "phi1", "detect"])
 def test_reactive_switches(trained, switch):
-    """Each ablation switch; "off" also feeds env 1 a NaN chunk, "detect" runs a sensor that drops out."""
+    """Each ablation switch; "off" also feeds env 1 a NaN chunk, "detect" runs a sensor that drops out.
+    "phi1" runs its 9 steps as three jitted calls of 3 (steps_per_call): the step-8 checks below read the
+    third call, so its step clock must have continued across the calls."""
     task = NanFTPeel(PEEL.cfg) if switch == "detect" else PEEL
     if switch == "off":
         trained = trained._replace(params={"chunk": trained.params["chunk"].at[1, 0, 0].set(jnp.nan)})
     keys = episode_keys(1, 2)
-    cfg = EvalConfig(episodes=2, batch=2, max_steps=9, video_episodes=0, reactive=reactive_config(switch))
+    cfg = EvalConfig(episodes=2, batch=2, max_steps=9, video_episodes=0, reactive=reactive_config(switch),
+                     steps_per_call=3 if switch == "phi1" else None)
     out = jax.device_get(make_closed_loop(task, trained, cfg)(keys))
     traj, metrics = out["trajectory"], out["metrics"]
     assert all(np.all(np.isfinite(v)) for v in metrics.values())
@@ -204,6 +196,7 @@ def test_reactive_switches(trained, switch):
         home = np.asarray(reset_peel(jax.random.split(keys[1])[0]).prev_target)
         np.testing.assert_allclose(traj["action"][1], np.broadcast_to(home, (9, 10)), atol=1e-6)
     if switch == "phi1":
+        assert np.flatnonzero(traj["inferred"]).tolist() == [0, 8]
         assert np.all(traj["phi"] == 1.0) and traj["use_contact"].all()
         # φ = 1 with a weak contact (tared |F| < 8 N, |τ| < 5 N·m at the inference step) shifts the chunk
         assert traj["shifted"][:, 0].all()  # at step 0 the tared reset reading is ~0 N: weak

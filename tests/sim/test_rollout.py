@@ -51,16 +51,6 @@ def test_fields_shapes_and_dtypes(episodes):
     assert np.asarray(episodes["depth"]).max() > 0  # the camera sees the scene
 
 
-def test_chunked_collector_equals_one_call(task, episodes):
-    chunked = make_collector(task, render=True, steps=T, steps_per_call=1)
-    assert chunked.chunk_lengths == [1] * T
-    again = collect_expert_episodes(task, keys_from_seeds([3, 4]), seeds=[3, 4], collector=chunked)
-    assert set(again) == set(episodes)
-    for name in episodes:
-        np.testing.assert_allclose(np.asarray(again[name], np.float64), np.asarray(episodes[name], np.float64),
-                                   atol=1e-5, err_msg=name)
-
-
 def test_same_keys_give_identical_episodes(task, collector, episodes):
     again = collect_expert_episodes(task, keys_from_seeds([3, 4]), seeds=[3, 4], collector=collector)
     for name in episodes:
