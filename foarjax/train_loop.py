@@ -296,7 +296,15 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
 
     mesh = parallel.make_data_mesh()
     parallel.check_batch_divisible(cfgs.train.batch_size, mesh)
+    phases, phase_start = {}, time.perf_counter()
+
+    def phase(name):  # seconds since the previous phase ended, for the summary's setup breakdown
+        nonlocal phase_start
+        now = time.perf_counter()
+        phases[name], phase_start = now - phase_start, now
+
     dataset_path = prepare_dataset(run_cfg, progress=progress, log=log)
+    phase("dataset_s")
     dataset = open_dataset(dataset_path, expected_task=run_cfg.task)
     norm_stats = norm_stats_for(dataset, cfgs.pipeline)
     config = run_config_dict(cfgs, norm_stats=norm_stats, dataset=dataset, dataset_path=dataset_path)
@@ -307,7 +315,10 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
 
     fields = [f for f in dataset.fields if f in ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat",
                                                  "intrinsics", "cam_to_world")]
-    sampler = make_batch_sampler(load_to_device(dataset, fields), cfgs.pipeline, norm_stats)
+    phase("open_s")
+    device_data = load_to_device(dataset, fields)
+    phase("upload_s")
+    sampler = make_batch_sampler(device_data, cfgs.pipeline, norm_stats)
     sample_batch, sampler_data = make_sampler_step(
         sampler, mesh, cfgs.train.batch_size, jax.random.fold_in(jax.random.PRNGKey(cfgs.train.seed), DATA_KEY_SALT))
     train_step = parallel.shard_train_step(make_train_step(policy, cfgs.policy, cfgs.train), mesh)
@@ -323,6 +334,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     _truncate_metrics(paths.metrics, int(state.step))
     state = parallel.put_replicated(state, mesh)
     first_step = int(state.step)
+    phase("init_s")
     setup_s = time.perf_counter() - start_time
 
     metrics_file = open(paths.metrics, "a")
@@ -334,6 +346,10 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
             for step in range(first_step + 1, run_cfg.steps + 1):
                 batch = sample_batch(sampler_data, state.step)
                 state, metrics = train_step(state, batch)
+                if step == first_step + 1:  # one wait, so the summary can tell compilation from training
+                    jax.block_until_ready(state.step)
+                    phase("first_step_s")
+                    steady_start = time.perf_counter()
                 bar.update(1)
                 last = step == run_cfg.steps
                 if step % run_cfg.log_every == 0 or last:
@@ -355,10 +371,14 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                     break
     finally:
         metrics_file.close()
+    loop_end = time.perf_counter()
     plot_losses(paths.metrics, paths.loss_plot)
     last_step = stopped_at if stopped_at is not None else run_cfg.steps
+    steady = None
+    if last_step > first_step + 1:
+        steady = (last_step - first_step - 1) * cfgs.train.batch_size / (loop_end - steady_start)
     return {"run_dir": run_dir, "steps": last_step, "planned_steps": run_cfg.steps, "first_step": first_step,
-            "final": final,
+            "final": final, "phases_s": phases, "steady_samples_per_s": steady,
             "setup_s": setup_s, "total_s": time.perf_counter() - start_time, "devices": mesh.devices.size,
             "device": str(jax.devices()[0].device_kind), "dataset": dataset_path}
 
@@ -370,9 +390,17 @@ def summary_table(summary: dict) -> str:
         steps += f" (of {summary['planned_steps']}: time limit)"
     rows = [("run", summary["run_dir"]), ("steps", steps),
             ("final loss", f"{final.get('loss', float('nan')):.4f}"),
-            ("samples/s", f"{final.get('samples_per_s', float('nan')):.1f}"),
+            ("samples/s", f"{final.get('samples_per_s', float('nan')):.1f} (last log window)"),
             ("setup (s)", f"{summary['setup_s']:.1f}"), ("total (s)", f"{summary['total_s']:.1f}"),
             ("devices", f"{summary['devices']} x {summary['device']}"), ("dataset", summary["dataset"])]
+    phases = summary.get("phases_s") or {}
+    if phases:
+        rows.insert(5, ("setup parts (s)", ", ".join(f"{k[:-2]} {v:.1f}" for k, v in phases.items()
+                                                     if k != "first_step_s")))
+    if "first_step_s" in phases:
+        rows.insert(6, ("first step (s)", f"{phases['first_step_s']:.1f} (compilation included)"))
+    if summary.get("steady_samples_per_s"):
+        rows.insert(4, ("steady samples/s", f"{summary['steady_samples_per_s']:.1f} (after the first step)"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 

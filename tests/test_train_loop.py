@@ -69,6 +69,13 @@ def test_generated_dataset_and_run_artifacts(runs):
         np.testing.assert_allclose(row["loss"], row["action_loss"] + 0.1 * row["bce"], rtol=1e-5)
     with open(paths.loss_plot, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    # The summary splits the setup into its parts and times the first (compiling) step apart.
+    assert set(full["phases_s"]) == {"dataset_s", "open_s", "upload_s", "init_s", "first_step_s"}
+    assert all(v >= 0 for v in full["phases_s"].values())
+    assert sum(v for k, v in full["phases_s"].items() if k != "first_step_s") <= full["setup_s"] + 1e-6
+    assert full["steady_samples_per_s"] > 0
+    table = train_loop.summary_table(full)
+    assert "steady samples/s" in table and "first step (s)" in table and "upload" in table
     # LATEST names the most recently started run (the resumed one).
     assert artifacts.latest_run(str(tmp / "runs")) == os.path.abspath(runs[2]["run_dir"])
 
