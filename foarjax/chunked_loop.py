@@ -7,9 +7,9 @@
 
 The two modes compute the same thing (same ops per step; the outputs agree to float rounding, and are
 bit-identical on the CPU in our tests). Chunks keep every array on the device: only the step offset goes
-in and the chunk's outputs stay device arrays until ``finish`` concatenates them. Chunking exists because a
-whole-episode scan around MJX physics can be much slower on a GPU than the same steps issued as a few
-shorter calls; it also lets a caller report progress between chunks (``on_chunk``).
+in and the chunk's outputs stay device arrays until ``finish`` concatenates them. One call is the fastest
+on the GPUs measured (docs/performance.md: chunks cost 7-18 % at 1 env); chunks are there for a backend
+where a long scan around MJX physics is slow, and to report progress between them (``on_chunk``).
 
 Contract. ``init(*args) -> (carry, extras)``; ``body(carry, t, extras) -> (carry, outputs)`` with ``t`` a
 scalar int32 step index; ``finish(carry, outputs, extras, *args) -> result`` where every leaf of
@@ -19,7 +19,6 @@ scalar int32 step index; ``finish(carry, outputs, extras, *args) -> result`` whe
 
 from __future__ import annotations
 
-import time
 from typing import Callable, Optional
 
 import jax
@@ -68,15 +67,19 @@ class ChunkedLoop:
         """Run the loop; ``on_chunk(steps_done, num_steps)`` is called after each chunk (chunked mode)."""
         if self.steps_per_call is None:
             return self._whole(*args)
-        carry, extras = self._init_jit(*args)
+        chunk = lambda length, carry, extras, first: self._chunk_jit(carry, extras, first, length)
+        return self._run_chunks(self._init_jit, chunk, self._finish_jit, args, on_chunk)
+
+    def _run_chunks(self, init, chunk, finish, args, on_chunk):
+        carry, extras = init(*args)
         pieces, first = [], 0
         for length in self.chunk_lengths:
-            carry, outputs = self._chunk_jit(carry, extras, jnp.int32(first), length)
+            carry, outputs = chunk(length, carry, extras, jnp.int32(first))
             pieces.append(outputs)
             first += length
             if on_chunk is not None:
                 on_chunk(first, self.num_steps)
-        return self._finish_jit(carry, pieces, extras, *args)
+        return finish(carry, pieces, extras, *args)
 
     def compile(self, *args) -> Callable:
         """Compile every piece for these argument shapes now; returns a callable with ``__call__``'s
@@ -86,30 +89,11 @@ class ChunkedLoop:
             return lambda *a, on_chunk=None: compiled(*a)
         carry, extras = jax.eval_shape(self._init, *args)
         init_c = self._init_jit.lower(*args).compile()
-        chunk_c, pieces = {}, []
-        for length in sorted(set(self.chunk_lengths)):
-            chunk_c[length] = self._chunk_jit.lower(carry, extras, jnp.int32(0), length).compile()
-        for length in self.chunk_lengths:
-            out_shape = jax.eval_shape(lambda c, e: self._chunk_jit(c, e, jnp.int32(0), length), carry, extras)[1]
-            pieces.append(out_shape)
+        chunk_c, outputs = {}, {}
+        for length in set(self.chunk_lengths):
+            lowered = self._chunk_jit.lower(carry, extras, jnp.int32(0), length)
+            chunk_c[length], outputs[length] = lowered.compile(), lowered.out_info[1]
+        pieces = [outputs[length] for length in self.chunk_lengths]
         finish_c = self._finish_jit.lower(carry, pieces, extras, *args).compile()
-
-        def run(*a, on_chunk=None):
-            c, e = init_c(*a)
-            outs, first = [], 0
-            for length in self.chunk_lengths:
-                c, o = chunk_c[length](c, e, jnp.int32(first))
-                outs.append(o)
-                first += length
-                if on_chunk is not None:
-                    on_chunk(first, self.num_steps)
-            return finish_c(c, outs, e, *a)
-
-        return run
-
-
-def timed_compile(loop: ChunkedLoop, *args) -> tuple[Callable, float]:
-    """(compiled runner, seconds the compile took)."""
-    start = time.perf_counter()
-    runner = loop.compile(*args)
-    return runner, time.perf_counter() - start
+        chunk = lambda length, c, e, first: chunk_c[length](c, e, first)
+        return lambda *a, on_chunk=None: self._run_chunks(init_c, chunk, finish_c, a, on_chunk)

@@ -6,9 +6,10 @@
     out["metrics"]["score"]          # (B,) the task's score per episode
 
 One compiled loop per batch shape: a ``lax.scan`` over control steps (10 Hz), as one jitted call or as
-chunks of steps (``EvalConfig.steps_per_call``), whose body works on all environments at once (``vmap`` of the task). At every ``inference_every``-th step a ``lax.cond`` on the
-scalar step counter renders RGB-D, builds the observation, samples the policy and feeds Algorithm 1
-(``foarjax.control.on_inference``); the other steps skip all of that. Every step pops the ensemble
+chunks of steps (``EvalConfig.steps_per_call``), whose body works on all environments at once (``vmap``
+of the task). At every ``inference_every``-th step a ``lax.cond`` on the scalar step counter renders
+RGB-D, builds the observation, samples the policy and feeds Algorithm 1 (``foarjax.control.on_inference``);
+the other steps skip all of that. Every step pops the ensemble
 buffers (``control_tick``), holds the previous target where no chunk covers the step, runs 50 MJX
 physics substeps (``task.step``) and pushes the 10 new F/T samples into the history ring.
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from foarjax.chunked_loop import ChunkedLoop, timed_compile
+from foarjax.chunked_loop import ChunkedLoop
 
 
 def _loop(num_steps, steps_per_call):
@@ -58,13 +58,12 @@ def test_chunk_lengths_progress_and_compiled_runner():
     seen = []
     direct = loop(weights, start, on_chunk=lambda done, total: seen.append((done, total)))
     assert seen == [(4, 10), (8, 10), (10, 10)]
-    runner, seconds = timed_compile(loop, weights, start)
-    assert seconds > 0
+    runner = loop.compile(weights, start)
     seen.clear()
     compiled = runner(weights, start, on_chunk=lambda done, total: seen.append(done))
     assert seen == [4, 8, 10]
     np.testing.assert_array_equal(np.asarray(compiled["states"]), np.asarray(direct["states"]))
-    whole_runner, _ = timed_compile(_loop(10, None), weights, start)
+    whole_runner = _loop(10, None).compile(weights, start)
     np.testing.assert_allclose(np.asarray(whole_runner(weights, start)["final"]), np.asarray(direct["final"]),
                                atol=1e-6)
 
