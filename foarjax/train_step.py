@@ -89,13 +89,15 @@ def make_train_step(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainCo
         else:
             grad_norm = optim.global_norm(grads)
         lr = optim.warmup_cosine(state.step, train_cfg.lr, train_cfg.warmup_steps, train_cfg.total_steps)
-        params, opt_state = optim.adamw_update(grads, state.opt_state, state.params, lr, b1=train_cfg.beta1,
-                                               b2=train_cfg.beta2, eps=train_cfg.eps,
-                                               weight_decay=train_cfg.weight_decay)
+        with jax.named_scope("optimizer"):  # names the update in device profiles
+            params, opt_state = optim.adamw_update(grads, state.opt_state, state.params, lr, b1=train_cfg.beta1,
+                                                   b2=train_cfg.beta2, eps=train_cfg.eps,
+                                                   weight_decay=train_cfg.weight_decay)
         ema_params = state.ema_params
         if train_cfg.ema:
-            ema = optim.ema_update(optim.EMAState(state.ema_params, state.step), params, power=train_cfg.ema_power,
-                                   max_value=train_cfg.ema_max_decay)
+            with jax.named_scope("ema"):
+                ema = optim.ema_update(optim.EMAState(state.ema_params, state.step), params,
+                                       power=train_cfg.ema_power, max_value=train_cfg.ema_max_decay)
             ema_params = ema.params
         new_state = TrainState(params=params, model_state=model_state, opt_state=opt_state, ema_params=ema_params,
                                step=state.step + 1, rng=rng)

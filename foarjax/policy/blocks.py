@@ -67,10 +67,11 @@ def point_tokens(params: dict, state: dict, cfg: PolicyConfig, obs: dict, *, tra
     """
     dtype = jnp.dtype(cfg.compute_dtype)
     xyz = obs["cloud_xyz"].astype(jnp.float32)
-    feats = point_features(xyz, obs["cloud_rgb"].astype(jnp.float32)).astype(dtype)
-    tokens, coords, valid, new_state = sparse_encoder(params, state, cfg.point_encoder, xyz, feats,
-                                                      obs["cloud_mask"], train=train)
-    pos = sparse_positional_encoding(coords, cfg.transformer.d_model)
+    with jax.named_scope("sparse_encoder"):  # names the block in device profiles
+        feats = point_features(xyz, obs["cloud_rgb"].astype(jnp.float32)).astype(dtype)
+        tokens, coords, valid, new_state = sparse_encoder(params, state, cfg.point_encoder, xyz, feats,
+                                                          obs["cloud_mask"], train=train)
+        pos = sparse_positional_encoding(coords, cfg.transformer.d_model)
     return tokens.astype(dtype), pos.astype(dtype), valid, new_state
 
 
@@ -89,9 +90,11 @@ def force_tokens(params: dict, cfg: PolicyConfig, ft: jax.Array):
     return tokens, pos, jnp.ones((batch, length), bool)
 
 
-def readout(params: dict, cfg: PolicyConfig, tokens, pos, valid, key, train: bool) -> jax.Array:
-    """DETR readout of a token set -> (B, D)."""
-    return transformer_readout(params, cfg.transformer, tokens, pos, valid, key=key, train=train)
+def readout(params: dict, cfg: PolicyConfig, tokens, pos, valid, key, train: bool, *,
+            name: str = "transformer") -> jax.Array:
+    """DETR readout of a token set -> (B, D); ``name`` labels the block in device profiles."""
+    with jax.named_scope(name):
+        return transformer_readout(params, cfg.transformer, tokens, pos, valid, key=key, train=train)
 
 
 def init_contact_predictor(key, cfg: PolicyConfig) -> tuple[dict, dict]:
@@ -108,12 +111,13 @@ def init_contact_predictor(key, cfg: PolicyConfig) -> tuple[dict, dict]:
 def contact_predictor_logit(params: dict, state: dict, cfg: PolicyConfig, image: jax.Array, ft: jax.Array, *,
                             train: bool) -> tuple[jax.Array, dict]:
     """image (B, H, W, 3) in [0, 1], ft (B, T_o, 6) -> (logit of future contact (B,), new_state)."""
-    image_features, image_state = resnet18(params["image_encoder"], state["image_encoder"], cfg.image_encoder,
-                                           image, train=train)
-    flat_ft = subsample_ft(cfg, ft).reshape(ft.shape[0], -1)
-    force_features = mlp(params["force_mlp"], flat_ft, relu_last=False)
-    both = jnp.concatenate([image_features, force_features.astype(image_features.dtype)], axis=-1)
-    return dense(params["head"], both)[:, 0], {"image_encoder": image_state}
+    with jax.named_scope("contact_predictor"):
+        image_features, image_state = resnet18(params["image_encoder"], state["image_encoder"],
+                                               cfg.image_encoder, image, train=train)
+        flat_ft = subsample_ft(cfg, ft).reshape(ft.shape[0], -1)
+        force_features = mlp(params["force_mlp"], flat_ft, relu_last=False)
+        both = jnp.concatenate([image_features, force_features.astype(image_features.dtype)], axis=-1)
+        return dense(params["head"], both)[:, 0], {"image_encoder": image_state}
 
 
 def detect_contact(cfg: PolicyConfig, ft: jax.Array) -> jax.Array:

@@ -59,7 +59,8 @@ def _force_feature(params, cfg: PolicyConfig, ft, key, train) -> jax.Array:
         tokens, _, _ = blocks.force_tokens(params["force_encoder"], cfg, ft)
         return jnp.mean(tokens, axis=1)
     tokens, pos, valid = blocks.force_tokens(params["force_encoder"], cfg, ft)
-    return blocks.readout(params["force_transformer"], cfg, tokens, pos, valid, key, train)
+    return blocks.readout(params["force_transformer"], cfg, tokens, pos, valid, key, train,
+                          name="force_transformer")
 
 
 def encode(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
@@ -68,7 +69,8 @@ def encode(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
     tokens, pos, valid, point_state = blocks.point_tokens(params["point_encoder"], state["point_encoder"], cfg,
                                                           obs, train=train)
     new_state = {**state, "point_encoder": point_state}
-    h_s = blocks.readout(params["point_transformer"], cfg, tokens, pos, valid, key_points, train)
+    h_s = blocks.readout(params["point_transformer"], cfg, tokens, pos, valid, key_points, train,
+                         name="point_transformer")
     ft = obs["ft"].astype(dtype)
     h_f = _force_feature(params, cfg, ft, key_force, train)
     batch = h_s.shape[0]

@@ -24,7 +24,9 @@ def denoiser(params: dict, cfg: PolicyConfig, cond: jax.Array):
 
 def action_loss(params: dict, cfg: PolicyConfig, cond: jax.Array, actions: jax.Array, key) -> jax.Array:
     """Epsilon-prediction MSE (scalar float32) for target chunks ``actions`` (B, T_a, action_dim)."""
-    return diffusion.ddpm_loss(cfg.diffusion, denoiser(params, cfg, cond), actions.astype(jnp.float32), key)
+    with jax.named_scope("action_head"):
+        return diffusion.ddpm_loss(cfg.diffusion, denoiser(params, cfg, cond), actions.astype(jnp.float32),
+                                   key)
 
 
 def sample_actions(params: dict, cfg: PolicyConfig, cond: jax.Array, key) -> jax.Array:

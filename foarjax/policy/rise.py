@@ -38,13 +38,14 @@ def encode(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
     tokens, pos, valid, point_state = blocks.point_tokens(params["point_encoder"], state["point_encoder"], cfg,
                                                           obs, train=train)
     if cfg.name == "rise":
-        h = blocks.readout(params["point_transformer"], cfg, tokens, pos, valid, key, train)
+        h = blocks.readout(params["point_transformer"], cfg, tokens, pos, valid, key, train,
+                           name="point_transformer")
     else:
         f_tokens, f_pos, f_valid = blocks.force_tokens(params["force_encoder"], cfg,
                                                        obs["ft"].astype(jnp.dtype(cfg.compute_dtype)))
         h = blocks.readout(params["token_transformer"], cfg, jnp.concatenate([tokens, f_tokens], axis=1),
                            jnp.concatenate([pos, f_pos], axis=1), jnp.concatenate([valid, f_valid], axis=1),
-                           key, train)
+                           key, train, name="token_transformer")
     return Encoding(h, None, jnp.zeros((h.shape[0],), jnp.float32), {**state, "point_encoder": point_state})
 
 

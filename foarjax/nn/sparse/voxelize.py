@@ -91,7 +91,8 @@ def voxelize(xyz: jax.Array, feats: jax.Array, mask: jax.Array, *, capacity: int
                                  & (unique.sorted_site == capacity), dtype=jnp.int32)
         return unique.site_keys, means, unique.num_unique, dropped_points
 
-    site_keys, voxel_feats, num_voxels, dropped_points = jax.vmap(one_sample)(keys, feats)
+    with jax.named_scope("voxelize"):  # names the step in device profiles
+        site_keys, voxel_feats, num_voxels, dropped_points = jax.vmap(one_sample)(keys, feats)
     stats = VoxelizeStats(
         num_voxels=num_voxels,
         num_dropped_voxels=jnp.maximum(num_voxels - capacity, 0),

@@ -1,0 +1,235 @@
+"""Where a train step's time goes: each block's forward+backward apart, and an optional device profile.
+
+    python experiments/bench/train_breakdown.py --policy foar --preset small --batch 64 --out breakdown.json
+    python experiments/bench/train_breakdown.py --preset paper --batch 64 --profile prof/ --out b.json
+    python experiments/bench/train_breakdown.py --preset tiny --batch 4 --points 512 --out /tmp/b.json  # CPU
+
+On a synthetic batch (``foarjax.policy.synthetic``) it times, each as its own jitted program with
+``block_until_ready`` (median of ``--repeats`` calls after warm-up):
+  - the whole train step (loss, gradients, clipping, AdamW, EMA);
+  - the forward+backward of each block, with the gradient taken with respect to that block's parameters
+    and inputs: the sparse point encoder (voxelization + ResNet14), the point transformer readout,
+    the force tokens + force transformer, the contact predictor (ResNet18 + F/T MLP), the diffusion
+    head's loss (ConditionalUnet1D);
+  - the optimizer update alone (clip + AdamW + EMA on gradients of the right shapes).
+
+The blocks' sum is not the step time: XLA fuses across block boundaries in the whole step. With
+``--profile DIR`` it also records a device trace of a few whole steps (``jax.profiler``) and prints the
+kernels with the largest total device time, from the trace's Perfetto JSON. Prints tables and writes JSON
+atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import glob
+import gzip
+import json
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from foarjax import policy
+from foarjax.atomic_io import write_json_atomic
+from foarjax import optim
+from foarjax.policy import blocks
+from foarjax.policy.head import action_loss
+from foarjax.policy.synthetic import synthetic_batch
+from foarjax.train_step import TrainConfig, init_train_state, make_train_step
+
+
+# jax.named_scope names the policy code puts around its blocks (see foarjax/policy), most specific first.
+SCOPES = ("voxelize", "sparse_encoder", "point_transformer", "force_transformer", "contact_predictor",
+          "action_head", "optimizer", "ema")
+
+
+def median_ms(fn, repeats: int, warmup: int = 2) -> tuple[float, float]:
+    """(first call seconds incl. compile, median ms of ``repeats`` calls)."""
+    start = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - start
+    for _ in range(warmup - 1):
+        jax.block_until_ready(fn())
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append((time.perf_counter() - start) * 1e3)
+    return first, statistics.median(times)
+
+
+def _fwd_bwd(fn, *args):
+    """jitted value-and-grad of ``sum(fn(*args))`` over every float argument."""
+    def scalar(*a):
+        out = fn(*a)
+        return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(out)
+                   if jnp.issubdtype(x.dtype, jnp.floating))
+    argnums = tuple(i for i, a in enumerate(args)
+                    if any(jnp.issubdtype(x.dtype, jnp.floating) for x in jax.tree_util.tree_leaves(a)))
+    grad = jax.jit(jax.value_and_grad(scalar, argnums=argnums))
+    return lambda: grad(*args)
+
+
+def block_programs(cfg, params: dict, state: dict, obs: dict, actions: jax.Array, key) -> dict:
+    """name -> zero-argument callable running that block's forward+backward (FoAR-family and RISE layouts)."""
+    enc, enc_state = params, state
+    programs = {}
+    if "point_encoder" in enc:
+        def points(p, xyz, rgb):
+            return blocks.point_tokens(p, enc_state["point_encoder"], cfg,
+                                       {**obs, "cloud_xyz": xyz, "cloud_rgb": rgb}, train=True)[:2]
+        programs["point encoder (voxelize + sparse ResNet14)"] = _fwd_bwd(points, enc["point_encoder"],
+                                                                         obs["cloud_xyz"], obs["cloud_rgb"])
+        tokens, pos, valid, _ = blocks.point_tokens(enc["point_encoder"], enc_state["point_encoder"], cfg, obs,
+                                                    train=True)
+        programs["point transformer readout"] = _fwd_bwd(
+            lambda p, t, q: blocks.readout(p, cfg, t, q, valid, key, True), enc["point_transformer"], tokens, pos)
+    if "force_transformer" in enc:
+        def force(pe, pt, ft):
+            tokens, pos, valid = blocks.force_tokens(pe, cfg, ft)
+            return blocks.readout(pt, cfg, tokens, pos, valid, key, True)
+        programs["force tokens + force transformer"] = _fwd_bwd(force, enc["force_encoder"],
+                                                                enc["force_transformer"], obs["ft"])
+    if "contact_predictor" in enc and "image_encoder" in enc["contact_predictor"]:
+        def predictor(p, image, ft):
+            return blocks.contact_predictor_logit(p, enc_state["contact_predictor"], cfg, image, ft,
+                                                  train=True)[0]
+        programs["contact predictor (ResNet18 + F/T MLP)"] = _fwd_bwd(predictor, enc["contact_predictor"],
+                                                                      obs["image"], obs["ft"])
+    pol = policy.get(cfg.name)
+    cond = jnp.zeros((actions.shape[0], pol.cond_dim(cfg)), jnp.float32)
+    programs["diffusion head loss (UNet1D)"] = _fwd_bwd(lambda p, c: action_loss(p, cfg, c, actions, key),
+                                                        params["action_head"], cond)
+    return programs
+
+
+def bench_optimizer(train_state, train_cfg: TrainConfig, repeats: int) -> float:
+    """Median ms of the global norm + AdamW + EMA update for gradients shaped like the parameters."""
+    grads = jax.tree_util.tree_map(lambda p: jnp.full_like(p, 1e-3), train_state.params)
+
+    @jax.jit
+    def update(params, opt_state, ema_params, step, grads):
+        norm = optim.global_norm(grads)
+        params, opt_state = optim.adamw_update(grads, opt_state, params, train_cfg.lr,
+                                               weight_decay=train_cfg.weight_decay)
+        ema = optim.ema_update(optim.EMAState(ema_params, step), params)
+        return params, opt_state, ema.params, norm
+
+    args = (train_state.params, train_state.opt_state, train_state.ema_params, train_state.step, grads)
+    return median_ms(lambda: update(*args), repeats)[1]
+
+
+def profile_top_kernels(trace_dir: str, top: int) -> tuple[list[dict], list[dict]]:
+    """(largest device-time ops, device time per model scope) from the trace JSON ``jax.profiler`` wrote
+    under ``trace_dir``; scopes are the ``jax.named_scope`` names of ``SCOPES`` found in an op's source."""
+    files = sorted(glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True))
+    files += sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True))
+    if not files:
+        return [], []
+    with gzip.open(files[-1], "rt") as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    names = {}  # (pid, tid) -> thread name, to keep device streams only
+    pids = {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") == "thread_name":
+            names[(e.get("pid"), e.get("tid"))] = e.get("args", {}).get("name", "")
+        if e.get("ph") == "M" and e.get("name") == "process_name":
+            pids[e.get("pid")] = e.get("args", {}).get("name", "")
+    # Device processes carry an "XLA Ops" line (HLO op names, one event per op run) and per-stream kernel
+    # lines; ops are counted where present (they name what the program does), else the stream kernels.
+    by_line = {line: (collections.Counter(), collections.Counter(), {}, collections.Counter())
+               for line in ("ops", "kernels")}
+    for e in events:
+        if e.get("ph") != "X" or "dur" not in e or "/device:" not in pids.get(e.get("pid"), ""):
+            continue
+        thread = names.get((e.get("pid"), e.get("tid")), "")
+        line = "ops" if thread == "XLA Ops" else "kernels" if "stream" in thread.lower() else None
+        if line is not None:
+            source = " ".join(str(v) for v in e.get("args", {}).values())
+            by_line[line][0][e["name"]] += e["dur"]
+            by_line[line][1][e["name"]] += 1
+            by_line[line][2].setdefault(e["name"], source[:300])
+            scope = next((s for s in SCOPES if s in source), "other")
+            by_line[line][3][scope] += e["dur"]
+    totals, counts, sources, scopes = by_line["ops"] if by_line["ops"][0] else by_line["kernels"]
+    total = sum(totals.values()) or 1.0
+    kernels = [{"kernel": name, "total_ms": us / 1e3, "calls": counts[name], "share": us / total,
+                "source": sources.get(name, "")} for name, us in totals.most_common(top)]
+    by_scope = [{"scope": name, "total_ms": us / 1e3, "share": us / total} for name, us in scopes.most_common()]
+    return kernels, by_scope
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", default="foar", choices=policy.POLICY_NAMES)
+    parser.add_argument("--preset", default="small", choices=sorted(policy.PRESETS))
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--points", type=int, default=8_000, help="points per cloud")
+    parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--profile", metavar="DIR", help="also write a device trace of 3 steps and rank its kernels")
+    parser.add_argument("--top", type=int, default=25, help="kernels listed from the profile")
+    parser.add_argument("--out", required=True, help="JSON output path")
+    args = parser.parse_args(argv)
+
+    cfg = dataclasses.replace(policy.policy_preset(args.preset, args.policy), compute_dtype=args.dtype)
+    pol = policy.get(cfg.name)
+    train_cfg = TrainConfig(batch_size=args.batch, warmup_steps=10, total_steps=1000, ema=True)
+    train_state = init_train_state(pol, cfg, train_cfg)
+    batch = synthetic_batch(jax.random.PRNGKey(1), cfg, args.batch, args.points)
+    result = {"policy": cfg.name, "preset": args.preset, "dtype": args.dtype, "batch": args.batch,
+              "points": args.points, "device": str(jax.devices()[0].device_kind), "jax": jax.__version__}
+
+    step = jax.jit(make_train_step(pol, cfg, train_cfg), donate_argnums=0)
+    holder = {"state": train_state}
+
+    def one_step():
+        holder["state"], metrics = step(holder["state"], batch)
+        return metrics["loss"]
+
+    first, step_ms = median_ms(one_step, args.repeats)
+    result["train_step"] = {"first_call_s": first, "ms": step_ms, "samples_per_s": args.batch / step_ms * 1e3}
+    state = holder["state"]
+    obs = {k: v for k, v in batch.items() if k not in ("action", "contact")}
+    rows = []
+    for name, fn in block_programs(cfg, state.params, state.model_state, obs, batch["action"],
+                                   jax.random.PRNGKey(7)).items():
+        first, ms = median_ms(fn, args.repeats)
+        rows.append({"block": name, "fwd_bwd_ms": ms, "first_call_s": first, "share_of_step": ms / step_ms})
+    rows.append({"block": "optimizer (clip + AdamW + EMA)",
+                 "fwd_bwd_ms": bench_optimizer(state, train_cfg, args.repeats), "first_call_s": None})
+    rows[-1]["share_of_step"] = rows[-1]["fwd_bwd_ms"] / step_ms
+    result["blocks"] = rows
+
+    if args.profile:
+        jax.block_until_ready(one_step())
+        with jax.profiler.trace(args.profile, create_perfetto_trace=True):
+            for _ in range(3):
+                jax.block_until_ready(one_step())
+        result["profile_dir"] = args.profile
+        result["top_kernels"], result["device_time_by_scope"] = profile_top_kernels(args.profile, args.top)
+    write_json_atomic(args.out, result)
+
+    print(f"{cfg.name} / {args.preset} / {args.dtype}, batch {args.batch}, {args.points} points, on "
+          f"{result['device']}")
+    print(f"{'what':<46s}{'ms':>10s}{'of step':>10s}")
+    print(f"{'whole train step':<46s}{step_ms:>10.2f}{'100 %':>10s}")
+    for row in rows:
+        print(f"{row['block']:<46s}{row['fwd_bwd_ms']:>10.2f}{100 * row['share_of_step']:>8.0f} %")
+    for row in result.get("device_time_by_scope", []):
+        print(f"  scope {row['scope']:<40s}{row['total_ms'] / 3:>9.2f} ms/step {100 * row['share']:>5.1f} %")
+    for row in result.get("top_kernels", []):
+        print(f"{row['kernel'][:60]:<60s}{row['total_ms'] / 3:>9.2f} ms/step {100 * row['share']:>5.1f} %  "
+              f"x{row['calls'] // 3}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
