@@ -5,6 +5,12 @@ contact, wipe a zigzag over the ink area (again while ink remains, up to ``max_p
 put-down spot, lower, open, retreat, done. Each sub-phase has a goal; the commanded target moves towards
 it at a speed limit (position) and turn-rate limit (orientation), so demonstrations are smooth.
 
+The wipe ends as soon as no ink is left, or at the end of a pass that left at most ``redo_fraction`` of the
+ink or erased nothing. If new ink appears (``wipe_general``'s rewrite) while the eraser, still in hand, is
+being carried away, the expert goes back to the board (at its current pose) and wipes again: from above
+the board straight to the hover pose, from the put-down side through a lift above the board's plane. The
+put-down spot is kept clear of the board's current footprint (a moved board could overhang it).
+
 Per-episode variation (``init_expert``): grasp height top / middle / bottom / off-centre with jitter,
 gripper yaw jitter, free-space, approach and wiping speeds, press depth, row spacing, start side, waits and
 the put-down spot.
@@ -49,7 +55,9 @@ class ExpertConfig:
     press_depth: Vec2 = (0.0025, 0.0045)
     board_clearance: float = 0.04  # pad above the board's plane carrying the eraser in, above its highest corner away
     lift_rise: float = 0.12  # TCP rise after grasping (more where the board's plane is higher at the eraser)
-    slow_lift: float = 0.03  # the first part of the lift runs at the approach speed, the rest at the free speed
+    # the lifts (off the table, off the board) run at the approach speed for their first ``slow_lift``, then at
+    # the free speed; lowering the eraser to the table runs at the free speed down to ``slow_lift`` above it
+    slow_lift: float = 0.03
     grasp_heights: tuple[float, float, float] = (0.068, 0.054, 0.040)  # finger centre above pad bottom
     grasp_height_jitter: float = 0.003
     off_centre: Vec2 = (0.012, 0.02)  # |lateral| offset along the handle for the off-centre grasp
@@ -62,6 +70,11 @@ class ExpertConfig:
     hover: float = 0.015
     close_wait: Vec2 = (3.0, 6.0)  # control steps
     place_jitter: float = 0.02
+    # the put-down pad footprint keeps this far from the board's footprint on the table (both projected);
+    # if it would not, the spot moves away from the board in ``place_shift`` steps, at most ``place_shifts``
+    place_margin: float = 0.02
+    place_shift: float = 0.01
+    place_shifts: int = 12
     ft_search_speed: float = 0.015
     ft_contact_force: float = 4.0
     ft_target_force: float = 10.0
@@ -146,6 +159,13 @@ def init_expert(key, task, state, cfg: ExpertConfig = ExpertConfig()) -> dict:
         "place_yaw": eraser_yaw,
         "depth": jnp.asarray(cfg.hover, jnp.float32), "depth_contact": jnp.zeros(()), "path_s": jnp.zeros(()),
         "tare": jnp.zeros(3), "contact_found": jnp.zeros((), bool),
+        # the lift starts from ``lift_from`` (TCP, m) and rises at least ``lift_min``: the grasp, or where the
+        # expert turned back to the board with the eraser in hand
+        "lift_from": grasp_point, "lift_min": jnp.asarray(cfg.lift_rise, jnp.float32),
+        "ink_count": jnp.sum(state.task["ink"]).astype(jnp.int32),  # ink cells at the last decision
+        "pass_base": jnp.zeros(()),  # passes are counted from this one (the last new ink or coming back)
+        "pass_erased": jnp.zeros((), bool),  # the current pass has erased a cell (or is a resumed one)
+        "rewritten": jnp.zeros((), bool),  # new ink appeared after the wipe ended
     }
 
 
@@ -189,6 +209,36 @@ def _path_point(points, cum, s):
     return points[i] + t * (points[i + 1] - points[i])
 
 
+def _board_footprint_gap(task, board_pos, board_rot, pad_xy, pad_yaw):
+    """Smallest separation (m) of the pad footprints (K, 2) at yaw ``pad_yaw`` from the board's footprint,
+    both projected on the table, over the separating axes; <= 0 where they overlap. Returns (K,)."""
+    c = task.cfg
+    hx, hy, hz = c.board_half_size
+    box = jnp.array([[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    board = board_pos[:2] + box @ board_rot[:2].T  # (8, 2)
+    px, py = c.pad_half_size[:2]
+    pad_rot = _rotz(pad_yaw)[:2, :2]
+    rect = jnp.array([[sx * px, sy * py] for sx in (-1, 1) for sy in (-1, 1)]) @ pad_rot.T  # (4, 2)
+    pads = pad_xy[:, None, :] + rect  # (K, 4, 2)
+    # the footprints' edges run along the pad's axes and the projections of the board's axes
+    edges = jnp.concatenate([pad_rot.T, board_rot[:2].T], 0)  # (5, 2)
+    axes = jnp.stack([-edges[:, 1], edges[:, 0]], -1) / jnp.maximum(jnp.linalg.norm(edges, axis=-1), 1e-9)[:, None]
+    b = board @ axes.T  # (8, 5)
+    p = pads @ axes.T  # (K, 4, 5)
+    gap = jnp.maximum(p.min(1) - b.max(0), b.min(0) - p.max(1))  # (K, 5)
+    return gap.max(-1)
+
+
+def _place_spot(task, es, board_pos, board_rot, cfg: ExpertConfig):
+    """Put-down spot (2,) of the pad centre: the episode's spot, moved away from the board's centre (on the
+    table) by the fewest ``place_shift`` steps that keep the pad ``place_margin`` clear of the board."""
+    away = es["place_pos"] - board_pos[:2]
+    away = away / jnp.maximum(jnp.linalg.norm(away), 1e-9)
+    spots = es["place_pos"] + (jnp.arange(cfg.place_shifts + 1) * cfg.place_shift)[:, None] * away
+    clear = _board_footprint_gap(task, board_pos, board_rot, spots, es["place_yaw"]) >= cfg.place_margin
+    return spots[jnp.where(jnp.any(clear), jnp.argmax(clear), cfg.place_shifts)]
+
+
 def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     """One 10 Hz decision: (action (10,) world TCP target, new expert state, phase id () int32)."""
     c = task.cfg
@@ -212,23 +262,23 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     def pad_on_board(xy, depth):
         return board_top + board_rot[:, :2] @ xy + normal * depth
 
-    start_xy = points[0]
+    # the pad comes down where the path stands: its start, or where the expert left off when it comes back
     path_xy = _path_point(points, cum, es["path_s"])
-    tcp_above_board, tcp_board_rot = _tcp_for_pad(task, pad_on_board(start_xy, 0.06), wipe_rot, believed_pos,
+    tcp_above_board, tcp_board_rot = _tcp_for_pad(task, pad_on_board(path_xy, 0.06), wipe_rot, believed_pos,
                                                   believed_rot)
-    tcp_hover, _ = _tcp_for_pad(task, pad_on_board(start_xy, cfg.hover), wipe_rot, believed_pos, believed_rot)
+    tcp_hover, _ = _tcp_for_pad(task, pad_on_board(path_xy, cfg.hover), wipe_rot, believed_pos, believed_rot)
     # Carrying the eraser in, the pad first rises above the board's top plane, extended beyond the board, by
     # ``board_clearance`` plus the most a level pad's corner reaches below its centre across that plane. The
     # carry then runs between two poses above that plane (the lift and ``tcp_above_board``), so it stays
     # above it and cannot strike the board; a board whose near edge is raised (wipe_general) was hit there.
     pad_reach = jnp.hypot(c.pad_half_size[0], c.pad_half_size[1]) * jnp.linalg.norm(normal[:2])
-    plane_z = board_top[2] - normal[:2] @ (grasp_point[:2] - board_top[:2]) / normal[2]
+    lift_from = es["lift_from"]
+    plane_z = board_top[2] - normal[:2] @ (lift_from[:2] - board_top[:2]) / normal[2]
     believed_pad_below_tcp = -task.robot_cfg.tcp_depth - (believed_pos + believed_rot @ jnp.array(
         [0.0, 0.0, -c.pad_half_size[2]]))[2]
     carry_pad_z = plane_z + (cfg.board_clearance + pad_reach) / normal[2]
-    lift = jnp.maximum(cfg.lift_rise, carry_pad_z + believed_pad_below_tcp - grasp_point[2])
-    tcp_press, _ = _tcp_for_pad(task, pad_on_board(jnp.where(sub == WIPE, path_xy, start_xy), es["depth"]),
-                                wipe_rot, believed_pos, believed_rot)
+    lift = jnp.maximum(es["lift_min"], carry_pad_z + believed_pad_below_tcp - lift_from[2])
+    tcp_press, _ = _tcp_for_pad(task, pad_on_board(path_xy, es["depth"]), wipe_rot, believed_pos, believed_rot)
     # Leaving the board, the pad first rises clear of the board's highest corner: on a tilted board
     # (wipe_general) a straight move towards the table would otherwise drag the pad through the board.
     hx, hy, hz = c.board_half_size
@@ -241,26 +291,30 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     # The F/T expert has measured its grasp-height error where the pad met the board (the believed depth at
     # first contact, along the eraser's axis); it corrects the put-down height by it. The others do not.
     height_error = jnp.where(es["contact_found"], es["depth_contact"], 0.0) if cfg.grasp_knowledge == "ft" else 0.0
-    place_xyz = jnp.concatenate([es["place_pos"], jnp.array([0.004]) + height_error])
+    place_xyz = jnp.concatenate([_place_spot(task, es, board_pos, board_rot, cfg), jnp.array([0.004]) + height_error])
     tcp_place, tcp_place_rot = _tcp_for_pad(task, place_xyz, place_rot, believed_pos, believed_rot)
     tcp_above_place = tcp_place + up * jnp.maximum(0.08, clear_z - place_xyz[2])
 
-    goal_pos = jnp.stack([grasp_point + up * 0.08, grasp_point, grasp_point, grasp_point + up * lift,
+    goal_pos = jnp.stack([grasp_point + up * 0.08, grasp_point, grasp_point, lift_from + up * lift,
                           tcp_above_board, tcp_hover, tcp_press, tcp_press, tcp_lift, tcp_above_place, tcp_place,
                           tcp_place, tcp_place + up * 0.1, tcp_place + up * 0.1])
     goal_rot = jnp.stack([grasp_rot] * 4 + [tcp_board_rot] * 5 + [tcp_place_rot] * 5)
     goal_width = jnp.array([open_width, open_width, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, open_width,
                             open_width, open_width])
-    # the lift leaves the table slowly, then speeds up: over a raised board edge the pad rises up to ~34 cm
-    lift_speed = jnp.where(es["target"][2] > grasp_point[2] + cfg.slow_lift, es["free_speed"], es["approach_speed"])
+    # the lifts leave the table and the board slowly, then speed up (over a raised board edge the pad rises
+    # up to ~34 cm); lowering the eraser to the table slows down for its last ``slow_lift``
+    target = es["target"]
+    fast, slow = es["free_speed"], es["approach_speed"]
+    lift_speed = jnp.where(target[2] > lift_from[2] + cfg.slow_lift, fast, slow)
+    lift_board_speed = jnp.where(jnp.dot(target[:3] - tcp_press, normal) > cfg.slow_lift, fast, slow)
+    lower_speed = jnp.where(target[2] > tcp_place[2] + cfg.slow_lift, fast, slow)
     speed = jnp.stack([es["free_speed"], es["approach_speed"], es["approach_speed"], lift_speed,
-                       es["free_speed"], es["approach_speed"], jnp.inf, jnp.inf, es["approach_speed"],
-                       es["free_speed"], es["approach_speed"], es["approach_speed"], es["approach_speed"],
+                       es["free_speed"], es["approach_speed"], jnp.inf, jnp.inf, lift_board_speed,
+                       es["free_speed"], lower_speed, es["approach_speed"], es["approach_speed"],
                        es["approach_speed"]])
     waits = jnp.array([0, 0, 1, 0, 0, 3, 0, 0, 0, 0, 1, 1, 0, 0]).at[CLOSE].set(es["close_wait"]).at[OPEN].set(
         es["close_wait"])
 
-    target = es["target"]
     pos, rot = target[:3], rotation_6d_to_matrix(target[3:9])
     pos, rot, dist, angle = move_towards(pos, rot, goal_pos[sub], goal_rot[sub], speed[sub] * dt, cfg.turn_rate * dt)
     reached = (dist < 1e-4) & (angle < 1e-3)
@@ -290,20 +344,43 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
         new_depth = jnp.where(sub == DESCEND_BOARD, jnp.maximum(depth - cfg.ft_search_speed * dt, -es["press"]), depth)
     new_depth = jnp.where(sub == HOVER, cfg.hover, new_depth)
 
-    # wiping: advance along the path; after each pass, another while ink remains
+    # ink cells left (the task's ink grid) and the fraction of all ink ever written they are
+    ink_count = jnp.sum(state.task["ink"]).astype(jnp.int32)
+    ink_left = ink_count / jnp.maximum(jnp.sum(state.task["ink_ever"]), 1) > cfg.redo_fraction
+    more_ink = ink_count > es["ink_count"]
+    # new ink counts as erasing: the (part of a) pass it appears in does not end the wipe for erasing nothing
+    pass_erased = es["pass_erased"] | ((sub == WIPE) & (ink_count < es["ink_count"])) | more_ink
+
+    # wiping: advance along the path; the wipe ends when no ink is left, or at the end of a pass that left at
+    # most ``redo_fraction``, erased nothing (what is left is out of the pad's reach) or was the last allowed
     path_length = cum[-1]
     path_s = jnp.where(sub == WIPE, es["path_s"] + es["wipe_speed"] * dt, es["path_s"])
     passes_done = jnp.floor(path_s / path_length)
-    ink_left = 1.0 - state.metrics["erased_fraction"] > cfg.redo_fraction
     crossed = jnp.floor(es["path_s"] / path_length) < passes_done
-    wipe_done = crossed & (~ink_left | (passes_done >= cfg.max_passes))
-    path_s = jnp.where(crossed & ~wipe_done, path_s, jnp.where(wipe_done, passes_done * path_length, path_s))
+    last_pass = passes_done - es["pass_base"] >= cfg.max_passes
+    wipe_done = (ink_count == 0) | (crossed & (~ink_left | ~pass_erased | last_pass))
+    path_s = jnp.where(wipe_done & crossed, passes_done * path_length, path_s)
+    pass_erased = pass_erased & ~crossed
+
+    # new ink after the wipe ended, with the eraser still in hand: back to the board. Just off it (within the
+    # hover height): down again from there; higher above it: to the hover pose; on the put-down side: lift
+    # above the board's plane first, as when carrying it in.
+    rewritten = (es["rewritten"] | more_ink) & (sub > WIPE)
+    back = rewritten & ink_left & (sub >= LIFT_BOARD) & (sub <= DESCEND_PLACE)
+    rise = jnp.dot(pos - tcp_press, normal)
+    near = (sub == LIFT_BOARD) & (rise < cfg.hover)
+    back_sub = jnp.where(near, DESCEND_BOARD, jnp.where(sub == LIFT_BOARD, HOVER, LIFT))
+    new_depth = jnp.where(back & near, depth + rise, new_depth)
 
     advance = jnp.select([sub == DESCEND_BOARD, sub == WIPE, sub == DONE], [descend_done, wipe_done, False],
                          reached & waited)
     new_sub = jnp.minimum(sub + advance.astype(jnp.int32), DONE)
+    new_sub = jnp.where(back, back_sub, new_sub)
     width = goal_width[sub]
     action = jnp.concatenate([pos, matrix_to_rotation_6d(rot), width[None]])
-    es = dict(es, subphase=new_sub, wait=jnp.where(advance | ~reached, 0, es["wait"] + 1), target=action,
-              depth=new_depth, depth_contact=depth_contact, contact_found=found, tare=tare, path_s=path_s)
+    es = dict(es, subphase=new_sub, wait=jnp.where(advance | back | ~reached, 0, es["wait"] + 1), target=action,
+              depth=new_depth, depth_contact=depth_contact, contact_found=found & ~back, tare=tare, path_s=path_s,
+              ink_count=ink_count, pass_erased=pass_erased | back, rewritten=rewritten & ~back,
+              pass_base=jnp.where(back | more_ink, jnp.floor(path_s / path_length), es["pass_base"]),
+              lift_from=jnp.where(back, pos, es["lift_from"]), lift_min=jnp.where(back, 0.0, es["lift_min"]))
     return action, es, PHASE_OF_SUBPHASE[sub]

@@ -15,9 +15,11 @@ and the ink left stays. A tool grasped 14 mm higher than assumed (the top grasp 
 belief) presses 36-38 N and stops the robot; the experts that know the offset, or feel it with the F/T,
 press 12-21 N.
 
-``wipe_general`` tilts and turns the board at random; its disturbances (``disturbance``) fire at
-``disturb_time_s``: ``rewrite`` writes new random strokes, ``move`` slides and turns the board in its
-own plane over ``move_duration_s``, ``rewrite+move`` does both.
+``wipe_general`` tilts and turns the board at random; its disturbances (``disturbance``) fire once, after
+the robot has wiped the board (the erased fraction has reached ``disturb_erased_fraction``), or at
+``disturb_time_s`` if that never happens: ``rewrite`` writes new random strokes, ``move`` slides and turns
+the board in its own plane over ``move_duration_s``, ``rewrite+move`` does both. The trigger reads the task
+state only, so an expert and a learned policy are disturbed by the same rule.
 """
 
 from __future__ import annotations
@@ -52,6 +54,11 @@ class WipeConfig:
     camera: CameraConfig = CameraConfig()
     general: bool = False  # wipe_general: random board tilt and height
     disturbance: Literal["none", "rewrite", "move", "rewrite+move"] = "none"
+    # the disturbance fires at the first control step that starts with at least this fraction of the ink
+    # erased (the paper's "after robot wiping"; 0.95 = the board counts as fully wiped); set above 1 to
+    # disturb at ``disturb_time_s`` only
+    disturb_erased_fraction: float = 0.95
+    # fallback: the disturbance fires at this time (s) at the latest, wiped or not
     disturb_time_s: float = 17.0
     move_duration_s: float = 1.0
     move_distance: Vec2 = (0.02, 0.05)
@@ -221,6 +228,7 @@ class WipeTask(Task):
             "move_offset": move_len * jnp.array([jnp.cos(move_dir), jnp.sin(move_dir)]),
             "move_yaw": jnp.deg2rad(c.move_yaw_deg) * jax.random.uniform(k_yaw, (), minval=-1.0, maxval=1.0),
             "rewrite_key": k_rewrite,
+            "disturbed_at": jnp.full((), -1, jnp.int32),  # control step at which the disturbance fired, -1 before
             "colour_scale": 1.0 + c.colour_jitter * jax.random.uniform(k_colour, (3, 3), minval=-1.0, maxval=1.0),
             "eraser_z0": eraser_pos[2],
             "grasped_once": jnp.zeros((), bool), "max_pad_force": jnp.zeros(()), **protective_stop_fields(),
@@ -235,17 +243,28 @@ class WipeTask(Task):
         """Board centre (3,) and quaternion (4,) at control step ``step`` (the move disturbance applied)."""
         frac = jnp.zeros(())
         if "move" in self.cfg.disturbance:
-            frac = jnp.clip((step - self.disturb_step + 1) / self.move_steps, 0.0, 1.0)
+            since = step - task_state["disturbed_at"] + 1
+            frac = jnp.where(task_state["disturbed_at"] >= 0, jnp.clip(since / self.move_steps, 0.0, 1.0), 0.0)
         rot0 = quat_to_matrix(task_state["board_quat0"])
         offset = rot0[:, :2] @ (frac * task_state["move_offset"])
         half = frac * task_state["move_yaw"] / 2
         turn = jnp.array([jnp.cos(half), 0.0, 0.0, jnp.sin(half)])
         return task_state["board_pos0"] + offset, _quat_mul(task_state["board_quat0"], turn)
 
+    def disturbance_fires(self, task_state: dict, step: jnp.ndarray) -> jnp.ndarray:
+        """() bool: the disturbance fires at control step ``step`` (not yet fired, and the erased fraction of
+        the ink ever written has reached ``disturb_erased_fraction`` or ``step`` is ``disturb_time_s``)."""
+        erased = 1.0 - jnp.sum(task_state["ink"]) / jnp.maximum(jnp.sum(task_state["ink_ever"]), 1)
+        due = (erased >= self.cfg.disturb_erased_fraction) | (step >= self.disturb_step)
+        return (task_state["disturbed_at"] < 0) & due
+
     def before_physics(self, state: State) -> State:
         task_state, data = state.task, state.data
+        if self.cfg.disturbance == "none":
+            return state
+        fire = self.disturbance_fires(task_state, state.step)
+        task_state = dict(task_state, disturbed_at=jnp.where(fire, state.step, task_state["disturbed_at"]))
         if "rewrite" in self.cfg.disturbance:
-            fire = state.step == self.disturb_step
             new_ink = self._ink_strokes(task_state["rewrite_key"]) & fire
             task_state = dict(task_state, ink=task_state["ink"] | new_ink, ink_ever=task_state["ink_ever"] | new_ink)
         if "move" in self.cfg.disturbance:
