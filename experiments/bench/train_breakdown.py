@@ -195,25 +195,28 @@ def main(argv: list[str] | None = None) -> int:
 
     first, step_ms = median_ms(one_step, args.repeats)
     result["train_step"] = {"first_call_s": first, "ms": step_ms, "samples_per_s": args.batch / step_ms * 1e3}
-    state = holder["state"]
-    obs = {k: v for k, v in batch.items() if k not in ("action", "contact")}
-    rows = []
-    for name, fn in block_programs(cfg, state.params, state.model_state, obs, batch["action"],
-                                   jax.random.PRNGKey(7)).items():
-        first, ms = median_ms(fn, args.repeats)
-        rows.append({"block": name, "fwd_bwd_ms": ms, "first_call_s": first, "share_of_step": ms / step_ms})
-    rows.append({"block": "optimizer (clip + AdamW + EMA)",
-                 "fwd_bwd_ms": bench_optimizer(state, train_cfg, args.repeats), "first_call_s": None})
-    rows[-1]["share_of_step"] = rows[-1]["fwd_bwd_ms"] / step_ms
-    result["blocks"] = rows
-
-    if args.profile:
+    print(f"whole train step {step_ms:.2f} ms (first call {first:.1f} s)", flush=True)
+    write_json_atomic(args.out, result)  # each part is saved as it finishes: a cut-off run keeps the rest
+    if args.profile:  # before the per-block programs, whose compilation takes longer than the trace
         jax.block_until_ready(one_step())
         with jax.profiler.trace(args.profile, create_perfetto_trace=True):
             for _ in range(3):
                 jax.block_until_ready(one_step())
         result["profile_dir"] = args.profile
         result["top_kernels"], result["device_time_by_scope"] = profile_top_kernels(args.profile, args.top)
+        write_json_atomic(args.out, result)
+    state = holder["state"]
+    obs = {k: v for k, v in batch.items() if k not in ("action", "contact")}
+    rows = result["blocks"] = []
+    for name, fn in block_programs(cfg, state.params, state.model_state, obs, batch["action"],
+                                   jax.random.PRNGKey(7)).items():
+        first, ms = median_ms(fn, args.repeats)
+        rows.append({"block": name, "fwd_bwd_ms": ms, "first_call_s": first, "share_of_step": ms / step_ms})
+        print(f"{name}: {ms:.2f} ms", flush=True)
+        write_json_atomic(args.out, result)
+    optimizer_ms = bench_optimizer(state, train_cfg, args.repeats)
+    rows.append({"block": "optimizer (clip + AdamW + EMA)", "fwd_bwd_ms": optimizer_ms, "first_call_s": None,
+                 "share_of_step": optimizer_ms / step_ms})
     write_json_atomic(args.out, result)
 
     print(f"{cfg.name} / {args.preset} / {args.dtype}, batch {args.batch}, {args.points} points, on "
