@@ -26,10 +26,9 @@ import collections
 import dataclasses
 import glob
 import gzip
+import importlib.util
 import json
 import os
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
@@ -48,19 +47,16 @@ SCOPES = ("voxelize", "sparse_encoder", "point_transformer", "force_transformer"
           "action_head", "optimizer", "ema")
 
 
-def median_ms(fn, repeats: int, warmup: int = 2) -> tuple[float, float]:
-    """(first call seconds incl. compile, median ms of ``repeats`` calls)."""
-    start = time.perf_counter()
-    jax.block_until_ready(fn())
-    first = time.perf_counter() - start
-    for _ in range(warmup - 1):
-        jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append((time.perf_counter() - start) * 1e3)
-    return first, statistics.median(times)
+def _load_bench(name: str):
+    """A sibling benchmark script as a module (the timing helper lives in experiments/bench/policy.py)."""
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"foarjax_bench_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+median_ms = _load_bench("policy").median_ms  # (first call s incl. compile, median ms of the repeats)
 
 
 def _fwd_bwd(fn, *args):
