@@ -120,6 +120,11 @@ def _quat_mul(a, b):
                       aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
 
 
+def erased_fraction(task_state: dict) -> jnp.ndarray:
+    """() float: the fraction of all ink ever written (rewrites included) that is erased now."""
+    return 1.0 - jnp.sum(task_state["ink"]) / jnp.maximum(jnp.sum(task_state["ink_ever"]), 1)
+
+
 class WipeTask(Task):
     name = "wipe"
     tool_body_name = "eraser"
@@ -254,8 +259,7 @@ class WipeTask(Task):
     def disturbance_fires(self, task_state: dict, step: jnp.ndarray) -> jnp.ndarray:
         """() bool: the disturbance fires at control step ``step`` (not yet fired, and the erased fraction of
         the ink ever written has reached ``disturb_erased_fraction`` or ``step`` is ``disturb_time_s``)."""
-        erased = 1.0 - jnp.sum(task_state["ink"]) / jnp.maximum(jnp.sum(task_state["ink_ever"]), 1)
-        due = (erased >= self.cfg.disturb_erased_fraction) | (step >= self.disturb_step)
+        due = (erased_fraction(task_state) >= self.cfg.disturb_erased_fraction) | (step >= self.disturb_step)
         return (task_state["disturbed_at"] < 0) & due
 
     def before_physics(self, state: State) -> State:
@@ -305,8 +309,7 @@ class WipeTask(Task):
     # ---- metrics and paint ------------------------------------------------------------------------
     def task_metrics(self, state: State) -> dict:
         c = self.cfg
-        total = jnp.maximum(jnp.sum(state.task["ink_ever"]), 1)
-        erased = 1.0 - jnp.sum(state.task["ink"]) / total
+        erased = erased_fraction(state.task)
         score = jnp.where(erased >= c.full_threshold, 1.0, jnp.where(erased >= c.partial_threshold, 0.5, 0.0))
         on_table = state.data.xpos[self.tool_body][2] < state.task["eraser_z0"] + 0.01
         placed = state.task["grasped_once"] & ~state.info["grasp_active"] & on_table
