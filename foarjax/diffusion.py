@@ -21,11 +21,15 @@ import numpy as np
 
 @dataclasses.dataclass(frozen=True)
 class DiffusionConfig:
-    """Noise schedule and sampler sizes. ``clip_sample`` <= 0 disables the x0 clamp."""
+    """Noise schedule and sampler sizes. ``clip_sample`` <= 0 disables the x0 clamp. ``sampler_unroll``:
+    denoising steps per iteration of the sampler's loop (``lax.scan``'s unroll; 1 = a loop of
+    ``num_inference_steps`` iterations, ``num_inference_steps`` = straight-line code, which compiles longer
+    and saves the loop's per-iteration overhead at small batches). The numbers do not depend on it."""
 
     num_train_steps: int = 100
     num_inference_steps: int = 20
     clip_sample: float = 1.0
+    sampler_unroll: int = 1
 
     def __post_init__(self):
         if self.num_train_steps < 1:
@@ -33,6 +37,9 @@ class DiffusionConfig:
         if not 1 <= self.num_inference_steps <= self.num_train_steps:
             raise ValueError(f"num_inference_steps must be in [1, num_train_steps={self.num_train_steps}], "
                              f"got {self.num_inference_steps}")
+        if not 1 <= self.sampler_unroll <= self.num_inference_steps:
+            raise ValueError(f"sampler_unroll must be in [1, num_inference_steps={self.num_inference_steps}], "
+                             f"got {self.sampler_unroll}")
 
 
 def squaredcos_cap_v2_betas(num_train_steps: int) -> np.ndarray:
@@ -86,11 +93,14 @@ def ddim_step(cfg: DiffusionConfig, x_t: jax.Array, eps_hat: jax.Array, abar_t: 
     return jnp.sqrt(abar_prev) * x0_hat + jnp.sqrt(1.0 - abar_prev) * eps_hat
 
 
-def ddim_sample(cfg: DiffusionConfig, denoiser: Callable[[jax.Array, jax.Array], jax.Array], x_T: jax.Array
+def ddim_sample(cfg: DiffusionConfig, denoiser: Callable[..., jax.Array], x_T: jax.Array, per_step=None
                 ) -> jax.Array:
     """Run the DDIM chain from x_T (B, ...) (usually N(0, I)) to x_0 with one ``lax.scan``.
 
-    ``denoiser(x_t, t (B,) int32) -> eps_hat`` is traced once; call this inside ``jax.jit``.
+    ``denoiser(x_t, t (B,) int32) -> eps_hat`` is traced once; call this inside ``jax.jit``. ``per_step``:
+    an optional pytree whose leaves have a leading axis of ``num_inference_steps``, in chain order
+    (t = 95, 90, ..., 0 for 100/20; see ``inference_timesteps``); the denoiser is then called as
+    ``denoiser(x_t, t, per_step_i)`` with step i's slice (e.g. timestep features computed once for the chain).
     """
     abar = alphas_cumprod(cfg)
     steps = inference_timesteps(cfg)
@@ -101,10 +111,11 @@ def ddim_sample(cfg: DiffusionConfig, denoiser: Callable[[jax.Array, jax.Array],
     batch = x_T.shape[0]
 
     def body(x, scan_in):
-        t, a_t, a_prev = scan_in
-        eps_hat = denoiser(x, jnp.full((batch,), t, jnp.int32)).astype(jnp.float32)
-        x_next = ddim_step(cfg, x.astype(jnp.float32), eps_hat, a_t, a_prev)
+        t, a_t, a_prev, extra = scan_in
+        t_batch = jnp.full((batch,), t, jnp.int32)
+        eps_hat = denoiser(x, t_batch) if per_step is None else denoiser(x, t_batch, extra)
+        x_next = ddim_step(cfg, x.astype(jnp.float32), eps_hat.astype(jnp.float32), a_t, a_prev)
         return x_next.astype(x_T.dtype), None
 
-    x0, _ = jax.lax.scan(body, x_T, (jnp.asarray(steps), abar_t, abar_prev))
+    x0, _ = jax.lax.scan(body, x_T, (jnp.asarray(steps), abar_t, abar_prev, per_step), unroll=cfg.sampler_unroll)
     return x0

@@ -1,5 +1,6 @@
 """DDPM/DDIM against hand-derived values and a float64 numpy reference."""
 
+import dataclasses
 import math
 
 import jax
@@ -36,6 +37,8 @@ def test_inference_timesteps_leading_spacing():
 def test_bad_config_raises():
     with pytest.raises(ValueError, match="num_inference_steps"):
         DiffusionConfig(num_train_steps=10, num_inference_steps=20)
+    with pytest.raises(ValueError, match="sampler_unroll"):
+        DiffusionConfig(sampler_unroll=0)
 
 
 def _numpy_ddim_step(x_t, eps, abar_t, abar_prev, clip):
@@ -76,6 +79,13 @@ def test_full_sampler_matches_numpy_chain_with_a_fixed_denoiser():
     denoiser = lambda xt, t: jnp.tanh(xt @ wj) + t[:, None, None] / 100.0
     got = jax.jit(lambda x0: diffusion.ddim_sample(cfg, denoiser, x0))(jnp.asarray(x_T, jnp.float32))
     np.testing.assert_allclose(np.asarray(got), x, rtol=1e-3, atol=1e-3)
+    # per-step inputs arrive in chain order (here t / 100 itself), whatever the unroll
+    offsets = jnp.asarray(diffusion.inference_timesteps(cfg) / 100.0, jnp.float32)
+    with_inputs = lambda xt, t, offset: jnp.tanh(xt @ wj) + offset
+    for unroll in (1, 3, 20):
+        run = dataclasses.replace(cfg, sampler_unroll=unroll)
+        fed = jax.jit(lambda x0: diffusion.ddim_sample(run, with_inputs, x0, per_step=offsets))
+        np.testing.assert_allclose(np.asarray(fed(jnp.asarray(x_T, jnp.float32))), np.asarray(got), atol=1e-6)
     assert np.all(np.abs(x) <= 1.0 + 1e-9)
 
 

@@ -72,10 +72,9 @@ def _init_res_block(key, cfg: UNet1DConfig, c_in: int, c_out: int) -> dict:
     return params
 
 
-def _res_block(params: dict, x: jax.Array, cond: jax.Array, cfg: UNet1DConfig) -> jax.Array:
-    """ConditionalResidualBlock1D: x (B, T, c_in), cond (B, cond_dim) -> (B, T, c_out)."""
+def _res_block(params: dict, x: jax.Array, film: jax.Array, cfg: UNet1DConfig) -> jax.Array:
+    """ConditionalResidualBlock1D: x (B, T, c_in), the block's FiLM output film (B, 2 c_out) -> (B, T, c_out)."""
     out = _conv_block(params["block0"], x, cfg)
-    film = dense(params["film"], mish(cond))
     c_out = out.shape[-1]
     scale, bias = film[:, None, :c_out], film[:, None, c_out:]
     out = _conv_block(params["block1"], scale * out + bias, cfg)
@@ -115,36 +114,91 @@ def init_unet1d(key, cfg: UNet1DConfig) -> dict:
     return params
 
 
-def unet1d(params: dict, cfg: UNet1DConfig, sample: jax.Array, timestep: jax.Array,
-           global_cond: jax.Array) -> jax.Array:
-    """sample (B, T, input_dim), timestep (B,) or scalar int/float, global_cond (B, global_cond_dim)
-    -> predicted noise (B, T, input_dim) in sample's dtype. T must be divisible by cfg.length_multiple."""
+def res_block_names(cfg: UNet1DConfig) -> tuple[str, ...]:
+    """Every residual block as "part/level/res" (e.g. "down/level0/res1", "mid/res0"), in forward order."""
+    down = [f"down/level{i}/res{j}" for i in range(len(cfg.down_dims)) for j in (0, 1)]
+    up = [f"up/level{i}/res{j}" for i in range(len(cfg.down_dims) - 1) for j in (0, 1)]
+    return (*down, "mid/res0", "mid/res1", *up)
+
+
+def _block(params: dict, name: str) -> dict:
+    for part in name.split("/"):
+        params = params[part]
+    return params
+
+
+def _step_features(params: dict, cfg: UNet1DConfig, timestep: jax.Array, dtype) -> jax.Array:
+    """Diffusion-step encoder: timestep (N,) -> (N, step_embed_dim) in ``dtype``."""
+    step = timestep_embedding(timestep, cfg.step_embed_dim).astype(dtype)
+    return dense(params["step_encoder"]["linear2"], mish(dense(params["step_encoder"]["linear1"], step)))
+
+
+def _check_inputs(cfg: UNet1DConfig, sample: jax.Array, global_cond: jax.Array | None) -> tuple[int, int]:
     check_array("unet1d sample", sample, (None, None, cfg.input_dim))
     batch, horizon = sample.shape[:2]
-    check_array("unet1d global_cond", global_cond, (batch, cfg.global_cond_dim))
+    if global_cond is not None:
+        check_array("unet1d global_cond", global_cond, (batch, cfg.global_cond_dim))
     if not jnp.issubdtype(sample.dtype, jnp.floating):
         raise ValueError(f"unet1d sample: expected a float dtype, got {sample.dtype}")
     if horizon == 0 or horizon % cfg.length_multiple:
         raise ValueError(f"unet1d: horizon T={horizon} must be a positive multiple of {cfg.length_multiple} "
                          f"for down_dims={cfg.down_dims}")
-    timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
-    step = timestep_embedding(timestep, cfg.step_embed_dim).astype(sample.dtype)
-    step = dense(params["step_encoder"]["linear2"], mish(dense(params["step_encoder"]["linear1"], step)))
-    cond = jnp.concatenate([step, global_cond.astype(sample.dtype)], axis=-1)
+    return batch, horizon
 
+
+def unet1d(params: dict, cfg: UNet1DConfig, sample: jax.Array, timestep: jax.Array,
+           global_cond: jax.Array) -> jax.Array:
+    """sample (B, T, input_dim), timestep (B,) or scalar int/float, global_cond (B, global_cond_dim)
+    -> predicted noise (B, T, input_dim) in sample's dtype. T must be divisible by cfg.length_multiple."""
+    batch, _ = _check_inputs(cfg, sample, global_cond)
+    timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
+    step = _step_features(params, cfg, timestep, sample.dtype)
+    cond = mish(jnp.concatenate([step, global_cond.astype(sample.dtype)], axis=-1))
+    film = {name: dense(_block(params, name)["film"], cond) for name in res_block_names(cfg)}
+    return unet1d_apply(params, cfg, sample, film)
+
+
+def unet1d_film_parts(params: dict, cfg: UNet1DConfig, timesteps: jax.Array, global_cond: jax.Array
+                      ) -> tuple[dict, dict]:
+    """The FiLM input is [step features ; global condition] and Mish acts per element, so each block's FiLM
+    output splits exactly into a step part and a condition part (their sum is ``unet1d``'s FiLM up to
+    float rounding). For a sampler that runs a fixed list of timesteps (N,) with one condition (B, G):
+    -> (step parts {block: (N, 2 c)} with the FiLM bias, condition parts {block: (B, 2 c)}), dtype of
+    ``global_cond``. Computing them once takes the FiLM layers (about 40 % of the head's weights) and the
+    step encoder out of every denoising step; ``unet1d_apply`` takes ``step[i][None] + condition``."""
+    check_array("unet1d global_cond", global_cond, (None, cfg.global_cond_dim))
+    dtype = global_cond.dtype
+    step = mish(_step_features(params, cfg, jnp.asarray(timesteps).reshape(-1), dtype))
+    cond = mish(global_cond)
+    step_parts, cond_parts = {}, {}
+    for name in res_block_names(cfg):
+        film = _block(params, name)["film"]
+        w = film["w"].astype(dtype)
+        step_parts[name] = step @ w[:cfg.step_embed_dim] + film["b"].astype(dtype)
+        cond_parts[name] = cond @ w[cfg.step_embed_dim:]
+    return step_parts, cond_parts
+
+
+def unet1d_apply(params: dict, cfg: UNet1DConfig, sample: jax.Array, film: dict) -> jax.Array:
+    """The convolutional path: sample (B, T, input_dim) and each residual block's FiLM output
+    {block: (B, 2 c) or (1, 2 c)} (see ``res_block_names``) -> predicted noise (B, T, input_dim)."""
+    _check_inputs(cfg, sample, None)
     x = sample
     skips = []
     for i in range(len(cfg.down_dims)):
         level = params["down"][f"level{i}"]
-        x = _res_block(level["res1"], _res_block(level["res0"], x, cond, cfg), cond, cfg)
+        x = _res_block(level["res0"], x, film[f"down/level{i}/res0"], cfg)
+        x = _res_block(level["res1"], x, film[f"down/level{i}/res1"], cfg)
         skips.append(x)
         if "downsample" in level:
             x = conv1d(level["downsample"], x, stride=2, padding=1)
-    x = _res_block(params["mid"]["res1"], _res_block(params["mid"]["res0"], x, cond, cfg), cond, cfg)
+    x = _res_block(params["mid"]["res0"], x, film["mid/res0"], cfg)
+    x = _res_block(params["mid"]["res1"], x, film["mid/res1"], cfg)
     for i in range(len(cfg.down_dims) - 1):
         level = params["up"][f"level{i}"]
         x = jnp.concatenate([x, skips.pop()], axis=-1)
-        x = _res_block(level["res1"], _res_block(level["res0"], x, cond, cfg), cond, cfg)
+        x = _res_block(level["res0"], x, film[f"up/level{i}/res0"], cfg)
+        x = _res_block(level["res1"], x, film[f"up/level{i}/res1"], cfg)
         x = conv_transpose1d(level["upsample"], x, stride=2, padding=1)
     x = _conv_block(params["final"]["block"], x, cfg)
     return conv1d(params["final"]["conv"], x)

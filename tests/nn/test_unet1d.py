@@ -7,6 +7,7 @@ import pytest
 
 import nn_numpy_reference as ref
 from foarjax.nn import UNet1DConfig, init_unet1d, unet1d
+from foarjax.nn.unet1d import res_block_names, unet1d_apply, unet1d_film_parts
 
 TINY = UNet1DConfig(input_dim=3, global_cond_dim=6, step_embed_dim=8, down_dims=(8, 16), kernel_size=3, n_groups=2)
 
@@ -74,6 +75,25 @@ def test_unet_matches_numpy(down_dims, horizon):
     want = _np_unet(ref.f64(params), cfg, sample, t.astype(np.float64), cond)
     assert out.shape == sample.shape
     np.testing.assert_allclose(np.asarray(out), want, rtol=1e-4, atol=1e-4)
+
+
+def test_film_split_into_step_and_condition_parts_matches_the_direct_film():
+    """The sampler's precomputed FiLM (step part of each timestep + condition part) against ``unet1d``."""
+    rng = np.random.default_rng(93)
+    cfg = UNet1DConfig(input_dim=3, global_cond_dim=6, step_embed_dim=8, down_dims=(8, 16, 16), kernel_size=3,
+                       n_groups=2)
+    params = _perturb_norms(rng, init_unet1d(jax.random.key(7), cfg))
+    timesteps = np.array([95, 40, 0])
+    sample = jnp.asarray(rng.normal(size=(2, 12, 3)), jnp.float32)
+    cond = jnp.asarray(rng.normal(size=(2, 6)), jnp.float32)
+    step_parts, cond_parts = unet1d_film_parts(params, cfg, jnp.asarray(timesteps), cond)
+    assert set(step_parts) == set(cond_parts) == set(res_block_names(cfg)) and len(res_block_names(cfg)) == 12
+    assert step_parts["mid/res0"].shape == (3, 32) and cond_parts["down/level0/res1"].shape == (2, 16)
+    apply = jax.jit(unet1d_apply, static_argnums=1)
+    for i, t in enumerate(timesteps):
+        film = {name: cond_parts[name] + step_parts[name][i][None] for name in cond_parts}
+        np.testing.assert_allclose(np.asarray(apply(params, cfg, sample, film)),
+                                   np.asarray(unet(params, cfg, sample, jnp.array([t, t]), cond)), rtol=1e-5, atol=1e-5)
 
 
 def test_structure_film_residual_and_unused_skip():
