@@ -59,8 +59,23 @@ def _load_bench(name: str):
 median_ms = _load_bench("policy").median_ms  # (first call s incl. compile, median ms of the repeats)
 
 
+def cost_of(compiled) -> dict:
+    """XLA's cost analysis of a compiled program: {"gflop", "gbytes_accessed"} (None where the backend
+    does not report them). These are the FLOP and memory-traffic floors the timings are read against."""
+    try:
+        cost = compiled.cost_analysis()
+    except Exception:  # not every backend implements cost analysis
+        cost = None
+    if isinstance(cost, (list, tuple)):
+        cost = cost[0] if cost else None
+    cost = cost or {}
+    scaled = lambda key: float(cost[key]) / 1e9 if key in cost else None
+    return {"gflop": scaled("flops"), "gbytes_accessed": scaled("bytes accessed")}
+
+
 def _fwd_bwd(fn, *args):
-    """jitted value-and-grad of ``sum(fn(*args))`` over every float argument."""
+    """jitted value-and-grad of ``sum(fn(*args))`` over every float argument, as a zero-argument callable
+    with ``.cost()`` giving its ``cost_of``."""
     def scalar(*a):
         out = fn(*a)
         return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(out)
@@ -68,7 +83,15 @@ def _fwd_bwd(fn, *args):
     argnums = tuple(i for i, a in enumerate(args)
                     if any(jnp.issubdtype(x.dtype, jnp.floating) for x in jax.tree_util.tree_leaves(a)))
     grad = jax.jit(jax.value_and_grad(scalar, argnums=argnums))
-    return lambda: grad(*args)
+    compiled = []  # compiled on the first call (timed as the first call), then reused
+
+    def run():
+        if not compiled:
+            compiled.append(grad.lower(*args).compile())
+        return compiled[0](*args)
+
+    run.cost = lambda: cost_of(compiled[0]) if compiled else cost_of(grad.lower(*args).compile())
+    return run
 
 
 def block_programs(cfg, params: dict, state: dict, obs: dict, actions: jax.Array, key) -> dict:
@@ -186,11 +209,15 @@ def main(argv: list[str] | None = None) -> int:
     holder = {"state": train_state}
 
     def one_step():
-        holder["state"], metrics = step(holder["state"], batch)
+        if "compiled" not in holder:
+            holder["compiled"] = step.lower(holder["state"], batch).compile()
+        holder["state"], metrics = holder["compiled"](holder["state"], batch)
         return metrics["loss"]
 
     first, step_ms = median_ms(one_step, args.repeats)
-    result["train_step"] = {"first_call_s": first, "ms": step_ms, "samples_per_s": args.batch / step_ms * 1e3}
+    step_cost = cost_of(holder["compiled"])
+    result["train_step"] = {"first_call_s": first, "ms": step_ms, "samples_per_s": args.batch / step_ms * 1e3,
+                            **step_cost}
     print(f"whole train step {step_ms:.2f} ms (first call {first:.1f} s)", flush=True)
     write_json_atomic(args.out, result)  # each part is saved as it finishes: a cut-off run keeps the rest
     if args.profile:  # before the per-block programs, whose compilation takes longer than the trace
@@ -207,20 +234,24 @@ def main(argv: list[str] | None = None) -> int:
     for name, fn in block_programs(cfg, state.params, state.model_state, obs, batch["action"],
                                    jax.random.PRNGKey(7)).items():
         first, ms = median_ms(fn, args.repeats)
-        rows.append({"block": name, "fwd_bwd_ms": ms, "first_call_s": first, "share_of_step": ms / step_ms})
+        rows.append({"block": name, "fwd_bwd_ms": ms, "first_call_s": first, "share_of_step": ms / step_ms,
+                     **fn.cost()})
         print(f"{name}: {ms:.2f} ms", flush=True)
         write_json_atomic(args.out, result)
     optimizer_ms = bench_optimizer(state, train_cfg, args.repeats)
     rows.append({"block": "optimizer (clip + AdamW + EMA)", "fwd_bwd_ms": optimizer_ms, "first_call_s": None,
-                 "share_of_step": optimizer_ms / step_ms})
+                 "share_of_step": optimizer_ms / step_ms, "gflop": None, "gbytes_accessed": None})
     write_json_atomic(args.out, result)
 
     print(f"{cfg.name} / {args.preset} / {args.dtype}, batch {args.batch}, {args.points} points, on "
           f"{result['device']}")
-    print(f"{'what':<46s}{'ms':>10s}{'of step':>10s}")
-    print(f"{'whole train step':<46s}{step_ms:>10.2f}{'100 %':>10s}")
+    fmt = lambda v: f"{v:>10.2f}" if v is not None else f"{'-':>10s}"
+    print(f"{'what':<46s}{'ms':>10s}{'of step':>10s}{'GFLOP':>10s}{'GB moved':>10s}")
+    print(f"{'whole train step':<46s}{step_ms:>10.2f}{'100 %':>10s}{fmt(step_cost['gflop'])}"
+          f"{fmt(step_cost['gbytes_accessed'])}")
     for row in rows:
-        print(f"{row['block']:<46s}{row['fwd_bwd_ms']:>10.2f}{100 * row['share_of_step']:>8.0f} %")
+        print(f"{row['block']:<46s}{row['fwd_bwd_ms']:>10.2f}{100 * row['share_of_step']:>8.0f} %"
+              f"{fmt(row['gflop'])}{fmt(row['gbytes_accessed'])}")
     for row in result.get("device_time_by_scope", []):
         print(f"  scope {row['scope']:<40s}{row['total_ms'] / 3:>9.2f} ms/step {100 * row['share']:>5.1f} %")
     for row in result.get("top_kernels", []):
