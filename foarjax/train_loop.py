@@ -272,6 +272,25 @@ def plot_losses(metrics_path: str, out_path: str) -> None:
     save_figure_atomic(fig, out_path)
 
 
+def check_sparse_capacity(policy_cfg: PolicyConfig, batch: dict, log=print) -> list[str]:
+    """Occupied sites of the batch's clouds at every sparse-encoder level against the static capacities.
+    Logs and returns one warning line per overflowing level (its largest-key sites are dropped, i.e. the
+    encoder misses part of the scene); [] when everything fits or the policy reads no point cloud."""
+    from foarjax.nn.sparse import capacity_overflows, sparse_site_counts
+    from foarjax.policy.validate import required_obs_keys
+
+    if "cloud_xyz" not in required_obs_keys(policy_cfg):
+        return []
+    encoder = policy_cfg.point_encoder
+    counts = jax.jit(lambda xyz, mask: sparse_site_counts(encoder, xyz, mask))(batch["cloud_xyz"], batch["cloud_mask"])
+    lines = capacity_overflows(jax.device_get(counts))
+    for line in lines:
+        log(f"WARNING: sparse encoder capacity overflow, {line}: the sites with the largest keys are dropped "
+            "and the policy sees only part of the scene; crop the cloud tighter (pipeline.crop_min/crop_max) "
+            "or raise policy.point_encoder.capacity")
+    return lines
+
+
 def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=print) -> dict:
     """Run (or resume) training; returns a summary (run dir, steps, final metrics, timings)."""
     from tqdm import tqdm
@@ -340,6 +359,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     metrics_file = open(paths.metrics, "a")
     loop_start = time.perf_counter()
     last_log_time, last_log_step, final, stopped_at = loop_start, first_step, {}, None
+    capacity_warnings: list[str] = []
     try:
         with tqdm(total=run_cfg.steps, initial=first_step, unit="step", disable=not progress,
                   desc=f"train {run_cfg.policy} on {run_cfg.task}") as bar:
@@ -349,6 +369,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                 if step == first_step + 1:  # one wait, so the summary can tell compilation from training
                     jax.block_until_ready(state.step)
                     phase("first_step_s")
+                    capacity_warnings = check_sparse_capacity(cfgs.policy, batch, log)
                     steady_start = time.perf_counter()
                 bar.update(1)
                 last = step == run_cfg.steps
@@ -379,6 +400,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
         steady = (last_step - first_step - 1) * cfgs.train.batch_size / (loop_end - steady_start)
     return {"run_dir": run_dir, "steps": last_step, "planned_steps": run_cfg.steps, "first_step": first_step,
             "final": final, "phases_s": phases, "steady_samples_per_s": steady,
+            "capacity_warnings": capacity_warnings,
             "setup_s": setup_s, "total_s": time.perf_counter() - start_time, "devices": mesh.devices.size,
             "device": str(jax.devices()[0].device_kind), "dataset": dataset_path}
 

@@ -186,3 +186,28 @@ def test_cli_resume_of_a_finished_run_runs_no_step(runs, capsys):
     assert f"{STEPS} -> {STEPS}" in capsys.readouterr().out
     assert train.main(["--out", resumed["run_dir"], "--resume", "--quiet", "--train.lr=1.0"]) == 2
     assert "train config differs" in capsys.readouterr().err
+
+
+def test_sparse_capacity_check_warns_only_when_a_level_overflows():
+    """The first-step check against hand-built clouds: 5 mm voxels of a dense 10 cm cube overflow the tiny
+    encoder's stride-1 capacity (512); 40 points in 40 voxels fit; a policy without a cloud is not checked."""
+    from foarjax.nn.sparse import capacity_overflows
+    from foarjax.policy import policy_preset
+
+    cfg = policy_preset("tiny", "foar")
+    rng = np.random.default_rng(4)
+    grid = np.stack(np.meshgrid(*[np.arange(20)] * 3, indexing="ij"), -1).reshape(-1, 3)  # 8000 voxels
+    dense = (grid[rng.permutation(len(grid))[:1000]] + 0.5) * 0.005 + np.array([0.0, 0.0, 0.5])
+    sparse = dense[:40]
+    logged = []
+    batch = {"cloud_xyz": np.stack([dense, np.pad(sparse, ((0, 960), (0, 0)))]).astype(np.float32),
+             "cloud_mask": np.stack([np.ones(1000, bool), np.arange(1000) < 40])}
+    lines = train_loop.check_sparse_capacity(cfg, batch, logged.append)
+    assert lines and lines[0] == "stride 1: up to 1000 sites, capacity 512"
+    assert len(logged) == len(lines) and "WARNING" in logged[0] and "crop" in logged[0]
+    fits = {k: v[1:] for k, v in batch.items()}
+    assert train_loop.check_sparse_capacity(cfg, fits, logged.append) == []
+    assert train_loop.check_sparse_capacity(policy_preset("tiny", "dp"), batch, logged.append) == []
+    counts = {"stride1": np.array([10, 700]), "capacity1": np.array([512, 512]),
+              "stride2": np.array([5, 9]), "capacity2": np.array([256, 256])}
+    assert capacity_overflows(counts) == ["stride 1: up to 700 sites, capacity 512"]

@@ -55,8 +55,12 @@ class PipelineConfig:
     horizon: int = 20
     num_points: int | None = None
     crop_frame: Literal["world", "camera"] = "world"
-    crop_min: tuple[float, float, float] = (-1.0, -1.0, -0.05)
-    crop_max: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    # The tabletop workspace every task shares (boards, objects, racks and put-down spots lie within
+    # x 0.3-0.8, y -0.3-0.3 m, moved boards included), from 6 mm above the table plane: ~5 sigma of the
+    # camera's vertical depth noise, so the featureless table drops out and the sparse encoder's
+    # capacity goes to the objects and the tool.
+    crop_min: tuple[float, float, float] = (0.2, -0.45, 0.006)
+    crop_max: tuple[float, float, float] = (0.85, 0.4, 0.6)
     depth_scale: float = 0.001
     fps: float = 10.0
     ft_rate: float = 100.0

@@ -19,6 +19,7 @@ from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from foarjax.checks import check_array
 from foarjax.config import lookup_preset
@@ -234,3 +235,17 @@ def sparse_site_counts(cfg: SparseEncoderConfig, xyz: jax.Array, mask: jax.Array
     counts["dropped_tokens"] = jnp.maximum(kept_last - cfg.max_tokens, 0)
     return counts
 
+
+def capacity_overflows(counts: dict) -> list[str]:
+    """Host side: one line per level whose occupied sites exceeded its capacity in some sample of
+    ``counts`` (the output of ``sparse_site_counts``), e.g. "stride 1: up to 20490 sites, capacity 8192".
+    An overflowing level keeps its smallest keys, so the encoder sees a slab of the scene, not all of it;
+    the levels above an overflow count only what was kept."""
+    lines = []
+    strides = sorted(int(k[len("stride"):]) for k in counts if k.startswith("stride"))
+    for stride in strides:
+        most = int(np.max(np.asarray(counts[f"stride{stride}"])))
+        capacity = int(np.max(np.asarray(counts[f"capacity{stride}"])))
+        if most > capacity:
+            lines.append(f"stride {stride}: up to {most} sites, capacity {capacity}")
+    return lines
