@@ -70,9 +70,14 @@ def paper() -> SparseEncoderConfig:
 
 
 def small() -> SparseEncoderConfig:
-    """Half-width encoder for the default CPU training run."""
+    """Half-width encoder for the default CPU training run, sized to the simulated tasks' clouds.
+
+    With the pipeline's default workspace crop, one expert episode per task occupies at most
+    4 485 / 1 565 / 474 / 156 / 53 / 24 sites per level (docs/decisions/data_pipeline.md), so the coarse,
+    costly levels keep >= 2x headroom and the tokens are the first 64 stride-32 sites.
+    """
     return SparseEncoderConfig(out_channels=256, planes=(32, 64, 128, 256),
-                               capacity=(8192, 4096, 2048, 512, 192, 100))
+                               capacity=(8192, 4096, 1024, 320, 128, 64), max_tokens=64)
 
 
 def tiny() -> SparseEncoderConfig:
