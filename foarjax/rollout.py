@@ -65,19 +65,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def _run_folder(ckpt: str) -> str:
-    """The run folder of a checkpoint path (where eval_<timestamp> goes by default)."""
-    from foarjax.run_artifacts import CHECKPOINTS_DIR, CONFIG_FILE
-
-    path = os.path.abspath(ckpt)
-    for _ in range(3):
-        if os.path.isfile(os.path.join(path, CONFIG_FILE)) and os.path.basename(path) != CHECKPOINTS_DIR \
-                and not os.path.basename(path).startswith("ckpt_"):
-            return path
-        path = os.path.dirname(path)
-    return os.path.abspath(ckpt)
-
-
 def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     """Load the policy, run the episodes, write metrics.json, videos and the plot; returns the summary."""
     import jax
@@ -87,7 +74,7 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     from foarjax import report, stats
     from foarjax.config import to_dict
     from foarjax.atomic_io import write_text_atomic
-    from foarjax.run_artifacts import latest_run, load_trained_policy
+    from foarjax.run_artifacts import latest_run, load_trained_policy, run_folder_of
     from foarjax.sim.scene import CONTROL_DT
 
     ckpt = args.ckpt if args.ckpt is not None else latest_run()
@@ -98,7 +85,7 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
                              seed=args.seed, video_episodes=min(args.videos, batch), inference_dtype=args.dtype,
                              tare_thresholds=not args.no_tare, steps_per_call=args.steps_per_call)
     task = ev.make_eval_task(trained, eval_cfg)
-    out_dir = args.out or os.path.join(_run_folder(ckpt), "eval_" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
+    out_dir = args.out or os.path.join(run_folder_of(ckpt), "eval_" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     os.makedirs(out_dir, exist_ok=True)
     log(f"evaluating {trained.policy_cfg.name} (step {trained.step}) on {trained.task}: {eval_cfg.episodes} episodes, "
         f"batch {eval_cfg.batch}, reactive {args.reactive}, disturbance {eval_cfg.disturbance} -> {out_dir}")

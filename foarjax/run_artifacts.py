@@ -201,6 +201,17 @@ def task_overrides(task: str, task_config: dict | None) -> dict:
     return {name: getattr(saved, name) for name, value in task_config.items() if default_dict.get(name) != value}
 
 
+def run_folder_of(ckpt: str) -> str:
+    """The run folder of a run, checkpoints/ or ckpt_<step> path (where evaluation outputs go by default)."""
+    path = os.path.abspath(ckpt)
+    for _ in range(3):
+        if os.path.isfile(os.path.join(path, CONFIG_FILE)) and os.path.basename(path) != CHECKPOINTS_DIR \
+                and not os.path.basename(path).startswith("ckpt_"):
+            return path
+        path = os.path.dirname(path)
+    return os.path.abspath(ckpt)
+
+
 def load_trained_policy(path: str, *, expected_policy: str | None = None) -> TrainedPolicy:
     """Load the newest checkpoint of a run folder (or a given ``ckpt_<step>`` folder) for inference.
 
