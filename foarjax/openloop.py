@@ -89,17 +89,20 @@ def open_loop_errors(trained, dataset, *, frames: int = 256, batch: int = 32, se
     norm = trained.norm_stats
 
     @jax.jit
-    def one_batch(params, state, frame_index, key):
-        obs, _ = sampler.gather(jax.random.PRNGKey(0), frame_index)  # no augmentation: the key is unused
+    def sample_and_compare(params, state, obs, key):
         phi, chunk = sample(params, state, {k: v for k, v in obs.items() if k not in ("action", "contact")}, key)
         errors = chunk_errors(unnormalize_actions(chunk, norm), unnormalize_actions(obs["action"], norm))
         return dict(errors, phi=phi, contact=obs["contact"])
 
+    def one_batch(frame_index, key):
+        # the sampler's own jitted gather (the dataset is its argument, not a constant of this program);
+        # with augmentation off its key is unused
+        obs, _ = sampler.gather(jax.random.PRNGKey(0), frame_index)
+        return jax.device_get(sample_and_compare(trained.params, trained.model_state, obs, key))
+
     padded = np.concatenate([chosen, np.repeat(chosen[-1:], (-chosen.size) % batch)])
     keys = jax.random.split(jax.random.PRNGKey(seed), padded.size // batch)
-    parts = [jax.device_get(one_batch(trained.params, trained.model_state, jnp.asarray(padded[i:i + batch]),
-                                      keys[i // batch]))
-             for i in range(0, padded.size, batch)]
+    parts = [one_batch(jnp.asarray(padded[i:i + batch]), keys[i // batch]) for i in range(0, padded.size, batch)]
     out = {name: np.concatenate([p[name] for p in parts])[:chosen.size] for name in parts[0]}
     if not has_learned_predictor(trained.policy_cfg):
         out.pop("phi"), out.pop("contact")
