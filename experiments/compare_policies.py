@@ -10,7 +10,8 @@
 Every policy trains with the same preset, steps, batch, seed and dataset (generated once into
 ``<out>/data`` if absent), then runs closed loop on the same ``--episodes`` episode keys, so per-episode
 scores are paired: the difference of each policy's mean score to the first policy's comes with a paired
-bootstrap 95 % interval. Writes ``<out>/results.json`` and ``<out>/results.md`` (atomically) and prints
+bootstrap 95 % interval. Each policy also gets its open-loop chunk errors (``foarjax.openloop``) on
+``--openloop-data`` (held-out demonstrations) or its training data. Writes ``<out>/results.json`` and ``<out>/results.md`` (atomically) and prints
 the markdown table; each policy's run folder ``<out>/<policy>`` keeps its checkpoints, metrics and plot.
 """
 
@@ -56,6 +57,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "phi = 0, so 'on' runs them without the contact correction)")
     parser.add_argument("--seed", type=int, default=0, help="init, data order and demo seed")
     parser.add_argument("--eval-seed", type=int, default=1, help="episode keys split(PRNGKey(eval_seed))")
+    parser.add_argument("--openloop-frames", type=int, default=256,
+                        help="dataset steps for the open-loop chunk errors (python -m foarjax.openloop); 0: skip")
+    parser.add_argument("--openloop-data", default=None,
+                        help="demonstrations for the open-loop errors, e.g. held-out ones (default: the training data)")
     parser.add_argument("--out", required=True)
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -89,6 +94,21 @@ def evaluate_policy(args, run_dir: str) -> tuple[dict, dict]:
     return result["metrics"], dict(result["timing"], reactive=args.reactive, train_step=int(trained.step))
 
 
+def open_loop_summary(args, run_dir: str) -> dict | None:
+    """``foarjax.openloop``'s aggregates of the trained policy on ``--openloop-data`` (or its training data)."""
+    if args.openloop_frames <= 0:
+        return None
+    from foarjax import openloop
+    from foarjax.data import open_dataset
+
+    trained = artifacts.load_trained_policy(run_dir)
+    data_dir = args.openloop_data or trained.config["dataset"]["path"]
+    per_frame = openloop.open_loop_errors(trained, open_dataset(data_dir, expected_task=trained.task),
+                                          frames=args.openloop_frames, batch=min(64, args.openloop_frames),
+                                          seed=args.eval_seed)
+    return dict(openloop.summarize(per_frame), dataset=os.path.abspath(data_dir))
+
+
 def paired_difference(ours: np.ndarray, reference: np.ndarray, seed: int = 0) -> dict:
     """Mean of ``ours - reference`` over the same episodes, with its paired bootstrap 95 % interval."""
     diff = np.asarray(ours, np.float64) - np.asarray(reference, np.float64)
@@ -98,7 +118,8 @@ def paired_difference(ours: np.ndarray, reference: np.ndarray, seed: int = 0) ->
 
 def markdown_table(results: dict) -> str:
     names = list(results["policies"])
-    head = ["policy", "train steps", *(f"{m} (95 % CI)" for m in TABLE_METRICS), f"score − {names[0]} (95 % CI)"]
+    head = ["policy", "train steps", *(f"{m} (95 % CI)" for m in TABLE_METRICS), f"score − {names[0]} (95 % CI)",
+            "open-loop pos / rot error"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name in names:
         row = results["policies"][name]
@@ -108,6 +129,8 @@ def markdown_table(results: dict) -> str:
             cells.append("n/a" if s is None else f"{s['mean']:.3f} [{s['ci_low']:.3f}, {s['ci_high']:.3f}]")
         d = row.get("score_minus_reference")
         cells.append("—" if d is None else f"{d['mean']:+.3f} [{d['ci_low']:+.3f}, {d['ci_high']:+.3f}]")
+        o = (row.get("openloop") or {}).get("all")
+        cells.append("—" if o is None else f"{o['pos_mean_mm']['mean']:.1f} mm / {o['rot_mean_deg']['mean']:.1f}°")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -129,7 +152,8 @@ def main(argv=None) -> int:
         row = {"train": {k: summary[k] for k in ("steps", "planned_steps", "setup_s", "total_s")} |
                         {"samples_per_s": summary["final"].get("samples_per_s"), "loss": summary["final"].get("loss")},
                "eval": timing, "summary": stats.summarize_metrics(metrics, seed=args.eval_seed),
-               "per_episode_score": np.asarray(metrics["score"]).tolist(), "wall_s": time.perf_counter() - start}
+               "per_episode_score": np.asarray(metrics["score"]).tolist(),
+               "openloop": open_loop_summary(args, summary["run_dir"]), "wall_s": time.perf_counter() - start}
         if reference is None:
             reference = np.asarray(metrics["score"])
         else:
