@@ -291,6 +291,23 @@ def check_sparse_capacity(policy_cfg: PolicyConfig, batch: dict, log=print) -> l
     return lines
 
 
+def check_empty_clouds(policy_cfg: PolicyConfig, batch: dict, log=print) -> list[str]:
+    """One warning line if some of the batch's clouds have no point left after cropping (the policy then sees
+    only padding; usually the workspace box does not match the camera or the scene), else []."""
+    from foarjax.policy.validate import required_obs_keys
+
+    if "cloud_mask" not in required_obs_keys(policy_cfg):
+        return []
+    points = np.asarray(jax.device_get(jnp.sum(batch["cloud_mask"], axis=1)))
+    if not np.any(points == 0):
+        return []
+    line = (f"{int(np.sum(points == 0))} of {points.size} clouds are empty after cropping (mean "
+            f"{points.mean():.0f} points per cloud)")
+    log(f"WARNING: {line}; check pipeline.crop_min/crop_max (world frame by default: the tabletop workspace "
+        "of docs/decisions/data_pipeline.md) against your camera and scene")
+    return [line]
+
+
 def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=print) -> dict:
     """Run (or resume) training; returns a summary (run dir, steps, final metrics, timings)."""
     from tqdm import tqdm
@@ -359,7 +376,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     metrics_file = open(paths.metrics, "a")
     loop_start = time.perf_counter()
     last_log_time, last_log_step, final, stopped_at = loop_start, first_step, {}, None
-    capacity_warnings: list[str] = []
+    batch_warnings: list[str] = []
     try:
         with tqdm(total=run_cfg.steps, initial=first_step, unit="step", disable=not progress,
                   desc=f"train {run_cfg.policy} on {run_cfg.task}") as bar:
@@ -369,7 +386,8 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                 if step == first_step + 1:  # one wait, so the summary can tell compilation from training
                     jax.block_until_ready(state.step)
                     phase("first_step_s")
-                    capacity_warnings = check_sparse_capacity(cfgs.policy, batch, log)
+                    batch_warnings = (check_empty_clouds(cfgs.policy, batch, log)
+                                      + check_sparse_capacity(cfgs.policy, batch, log))
                     steady_start = time.perf_counter()
                 bar.update(1)
                 last = step == run_cfg.steps
@@ -400,7 +418,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
         steady = (last_step - first_step - 1) * cfgs.train.batch_size / (loop_end - steady_start)
     return {"run_dir": run_dir, "steps": last_step, "planned_steps": run_cfg.steps, "first_step": first_step,
             "final": final, "phases_s": phases, "steady_samples_per_s": steady,
-            "capacity_warnings": capacity_warnings,
+            "batch_warnings": batch_warnings,
             "setup_s": setup_s, "total_s": time.perf_counter() - start_time, "devices": mesh.devices.size,
             "device": str(jax.devices()[0].device_kind), "dataset": dataset_path}
 

@@ -188,7 +188,7 @@ def test_cli_resume_of_a_finished_run_runs_no_step(runs, capsys):
     assert "train config differs" in capsys.readouterr().err
 
 
-def test_sparse_capacity_check_warns_only_when_a_level_overflows():
+def test_first_batch_checks_warn_only_on_overflow_or_empty_clouds():
     """The first-step check against hand-built clouds: 5 mm voxels of a dense 10 cm cube overflow the tiny
     encoder's stride-1 capacity (512); 40 points in 40 voxels fit; a policy without a cloud is not checked."""
     from foarjax.nn.sparse import capacity_overflows
@@ -208,6 +208,11 @@ def test_sparse_capacity_check_warns_only_when_a_level_overflows():
     fits = {k: v[1:] for k, v in batch.items()}
     assert train_loop.check_sparse_capacity(cfg, fits, logged.append) == []
     assert train_loop.check_sparse_capacity(policy_preset("tiny", "dp"), batch, logged.append) == []
+    assert train_loop.check_empty_clouds(cfg, batch, logged.append) == []
+    empty = dict(batch, cloud_mask=np.stack([batch["cloud_mask"][0], np.zeros(1000, bool)]))
+    assert train_loop.check_empty_clouds(cfg, empty, logged.append) == [
+        "1 of 2 clouds are empty after cropping (mean 500 points per cloud)"]
+    assert "crop_min" in logged[-1]
     counts = {"stride1": np.array([10, 700]), "capacity1": np.array([512, 512]),
               "stride2": np.array([5, 9]), "capacity2": np.array([256, 256])}
     assert capacity_overflows(counts) == ["stride 1: up to 700 sites, capacity 512"]
