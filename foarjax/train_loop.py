@@ -274,8 +274,8 @@ def plot_losses(metrics_path: str, out_path: str) -> None:
 
 def check_sparse_capacity(policy_cfg: PolicyConfig, batch: dict, log=print) -> list[str]:
     """Occupied sites of the batch's clouds at every sparse-encoder level against the static capacities.
-    Logs and returns one warning line per overflowing level (its largest-key sites are dropped, i.e. the
-    encoder misses part of the scene); [] when everything fits or the policy reads no point cloud."""
+    Logs and returns one warning line per overflowing level (it is thinned: the encoder sees a sparser
+    scene than the capacity was meant for); [] when everything fits or the policy reads no point cloud."""
     from foarjax.nn.sparse import capacity_overflows, sparse_site_counts
     from foarjax.policy.validate import required_obs_keys
 
@@ -285,9 +285,9 @@ def check_sparse_capacity(policy_cfg: PolicyConfig, batch: dict, log=print) -> l
     counts = jax.jit(lambda xyz, mask: sparse_site_counts(encoder, xyz, mask))(batch["cloud_xyz"], batch["cloud_mask"])
     lines = capacity_overflows(jax.device_get(counts))
     for line in lines:
-        log(f"WARNING: sparse encoder capacity overflow, {line}: the sites with the largest keys are dropped "
-            "and the policy sees only part of the scene; crop the cloud tighter (pipeline.crop_min/crop_max) "
-            "or raise policy.point_encoder.capacity")
+        log(f"WARNING: sparse encoder capacity overflow, {line}: the level is thinned to fit, so the policy "
+            "sees a sparser scene; crop the cloud tighter (pipeline.crop_min/crop_max) or raise "
+            "policy.point_encoder.capacity")
     return lines
 
 

@@ -107,3 +107,32 @@ def multihead_attention(p, q_in, k_in, v_in, num_heads, key_valid=None):
                 weights[:, valid[n]] = z / z.sum(-1, keepdims=True)
             out[n, :, sl] = weights @ v[n, :, sl]
     return out @ p["out_proj"]["w"] + p["out_proj"]["b"]
+
+
+def sparse_keys(coords):
+    """(n, 3) int coordinates -> (n,) int64 keys: x and y in 10 bits, z in 11, offset to be non-negative."""
+    offset = np.asarray(coords, np.int64) - np.array([-512, -512, -1024])
+    return (offset[:, 0] << 21) | (offset[:, 1] << 11) | offset[:, 2]
+
+
+def key_hash_unit(keys):
+    """murmur3's 32-bit finalizer of each key, top 24 bits as a fraction in [0, 1)."""
+    mask = np.uint64(0xFFFFFFFF)
+    h = np.asarray(keys, np.uint64) & mask
+    h = ((h ^ (h >> np.uint64(16))) * np.uint64(0x85EBCA6B)) & mask
+    h = ((h ^ (h >> np.uint64(13))) * np.uint64(0xC2B2AE35)) & mask
+    h = h ^ (h >> np.uint64(16))
+    return (h >> np.uint64(8)).astype(np.float64) / float(1 << 24)
+
+
+def thin_sites(unique_coords, capacity):
+    """Boolean mask over lexicographically sorted distinct sites (n, 3): which a level of ``capacity`` keeps.
+    All if they fit; else those whose key hash is below (capacity - 2 sqrt(capacity)) / n, at most the
+    first ``capacity`` of them."""
+    n = len(unique_coords)
+    keep = np.ones(n, bool)
+    if n > capacity:
+        fraction = np.float32(max(capacity - 2.0 * np.sqrt(capacity), 1.0)) / np.float32(n)
+        keep = key_hash_unit(sparse_keys(unique_coords)) < fraction
+    keep &= np.cumsum(keep) <= capacity
+    return keep

@@ -2,7 +2,7 @@
 
 The reference puts the same occupied voxels on a dense grid (origin a multiple of the coarsest
 stride, so every level aligns), runs ``lax.conv_general_dilated`` and masks the outputs to the active
-sites, which it computes independently with numpy (floor, np.unique, truncation to capacity).
+sites, which it computes independently with numpy (floor, np.unique, the hash thinning of a full level).
 """
 
 import dataclasses
@@ -12,6 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax import lax
+
+import nn_numpy_reference as ref
 
 from foarjax.nn.sparse import (init_sparse_encoder, neighbour_map, exact_site_map, sparse_conv, sparse_encoder,
                                sparse_encoder_preset, sparse_hierarchy, sum_pool, voxelize)
@@ -40,14 +42,15 @@ def make_cloud(rng, batch, num):
 
 
 def numpy_levels(xyz, mask, capacities, strides):
-    """Per sample, the sorted active coordinates of every level (truncated to the capacities)."""
+    """Per sample, the sorted active coordinates of every level (thinned to the capacities)."""
     levels = []
     for b in range(xyz.shape[0]):
         coords = np.floor(xyz[b][mask[b]].astype(np.float64) / VOXEL).astype(np.int64)
         per_level, previous = [], coords
         for stride, cap in zip(strides, capacities):
             floored = np.floor_divide(previous, stride) * stride
-            previous = np.unique(floored, axis=0)[:cap] if len(floored) else np.zeros((0, 3), np.int64)
+            unique = np.unique(floored, axis=0) if len(floored) else np.zeros((0, 3), np.int64)
+            previous = unique[ref.thin_sites(unique, cap)]
             per_level.append(previous)
         levels.append(per_level)
     return [[levels[b][lvl] for b in range(len(levels))] for lvl in range(len(strides))]
@@ -255,7 +258,7 @@ def reference_inputs(xyz, feats, mask, cfg):
         sums = np.zeros((len(unique), feats.shape[-1]))
         np.add.at(sums, inverse, feats[b][mask[b]])
         counts = np.maximum(np.bincount(inverse, minlength=len(unique)), 1)
-        voxel_means.append((sums / counts[:, None])[: caps[0]])
+        voxel_means.append((sums / counts[:, None])[ref.thin_sites(unique, caps[0])])
     grid0 = to_grid(voxel_means, levels[0], 1)
     occs = [jnp.asarray(occupancy(levels[i], s)) for i, s in enumerate(cfg.strides)]
     return levels, grid0, occs

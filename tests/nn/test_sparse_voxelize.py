@@ -5,11 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import nn_numpy_reference as ref
 from foarjax.nn.sparse import SENTINEL_KEY, decode_keys, encode_keys, voxelize
 
 
 def reference_voxelize(xyz, feats, mask, voxel_size, capacity, rounding="floor"):
-    """numpy float64: per sample, sorted unique voxel coords (first ``capacity``) and mean features."""
+    """numpy float64: per sample, sorted unique voxel coords (thinned to ``capacity``) and mean features."""
     out = []
     for b in range(xyz.shape[0]):
         pts = xyz[b][mask[b]].astype(np.float64) / voxel_size
@@ -22,7 +23,8 @@ def reference_voxelize(xyz, feats, mask, voxel_size, capacity, rounding="floor")
         sums = np.zeros((len(unique), feats.shape[-1]))
         np.add.at(sums, inverse, feats[b][mask[b]].astype(np.float64))
         means = sums / np.bincount(inverse)[:, None]
-        out.append((unique[:capacity], means[:capacity]))
+        keep = ref.thin_sites(unique, capacity)
+        out.append((unique[keep], means[keep]))
     return out
 
 
@@ -77,7 +79,7 @@ def test_trunc_merges_the_voxels_around_zero():
     assert int(trunc_sites.valid.sum()) == 2
 
 
-def test_capacity_overflow_drops_the_largest_keys_and_counts_them():
+def test_capacity_overflow_thins_the_voxels_evenly_and_counts_them():
     rng = np.random.default_rng(3)
     voxel = 0.01
     xyz = cloud(rng, 2, 300, 10, voxel, duplicate_fraction=0.1)
@@ -86,14 +88,30 @@ def test_capacity_overflow_drops_the_largest_keys_and_counts_them():
     capacity = 50
     sites, voxel_feats, stats = voxelize(xyz, feats, mask, capacity=capacity, voxel_size=voxel)
     ref_full = reference_voxelize(xyz, feats, mask, voxel, 10 ** 6)
-    check_against_reference(sites, voxel_feats, reference_voxelize(xyz, feats, mask, voxel, capacity))
-    for b, (coords, _) in enumerate(ref_full):
+    ref_kept = reference_voxelize(xyz, feats, mask, voxel, capacity)
+    check_against_reference(sites, voxel_feats, ref_kept)
+    for b, ((coords, _), (kept_coords, _)) in enumerate(zip(ref_full, ref_kept)):
+        assert len(coords) > 4 * capacity  # far over: about 50 - 2 sqrt(50) = 36 sites are kept
+        assert capacity - 4 * np.sqrt(capacity) < len(kept_coords) <= capacity
         assert int(stats.num_voxels[b]) == len(coords)
-        assert int(stats.num_dropped_voxels[b]) == len(coords) - capacity
+        assert int(stats.num_dropped_voxels[b]) == len(coords) - len(kept_coords)
         point_coords = np.floor(xyz[b].astype(np.float64) / voxel).astype(np.int64)
-        kept = {tuple(c) for c in coords[:capacity]}
+        kept = {tuple(c) for c in kept_coords}
         dropped_points = sum(tuple(c) not in kept for c in point_coords)
         assert int(stats.num_dropped_points[b]) == dropped_points
+        # even thinning, not a slab: the kept sites span (nearly) the whole x range, not its lowest part
+        span = np.ptp(coords[:, 0])
+        assert np.ptp(kept_coords[:, 0]) >= 0.8 * span
+        assert np.mean(kept_coords[:, 0]) == pytest.approx(np.mean(coords[:, 0]), abs=0.2 * span)
+
+
+def test_a_cloud_that_fits_keeps_every_voxel():
+    rng = np.random.default_rng(5)
+    xyz = cloud(rng, 1, 60, 3, 0.01, duplicate_fraction=0.0)
+    full = reference_voxelize(xyz, np.ones((1, 60, 1), np.float32), np.ones((1, 60), bool), 0.01, 10 ** 6)[0][0]
+    sites, _, stats = voxelize(xyz, np.ones((1, 60, 1), np.float32), np.ones((1, 60), bool), capacity=len(full),
+                               voxel_size=0.01)
+    assert int(np.asarray(sites.valid).sum()) == len(full) and int(stats.num_dropped_voxels[0]) == 0
 
 
 def test_out_of_range_points_are_dropped_and_counted():

@@ -6,9 +6,10 @@
     1x1 conv with bias -> out_channels
 
 Every level has a static site capacity (``capacity[0]`` voxels at stride 1, ..., ``capacity[-1]`` at
-the last stride). Sites are sorted lexicographically by (x, y, z), so when a level overflows, or when
-there are more output sites than ``max_tokens``, the sites with the largest keys (highest x, then y,
-then z) are dropped: deterministic, and counted by ``sparse_site_counts``.
+the last stride). A level that overflows is thinned evenly by a hash of the site keys
+(``sites.unique_sites``). Sites are sorted lexicographically by (x, y, z); when there are more output
+sites than ``max_tokens``, the tokens are the first ones in that order. Both are deterministic and
+counted by ``sparse_site_counts``.
 BatchNorm statistics use the valid sites of the whole batch only.
 """
 
@@ -244,8 +245,9 @@ def sparse_site_counts(cfg: SparseEncoderConfig, xyz: jax.Array, mask: jax.Array
 def capacity_overflows(counts: dict) -> list[str]:
     """Host side: one line per level whose occupied sites exceeded its capacity in some sample of
     ``counts`` (the output of ``sparse_site_counts``), e.g. "stride 1: up to 20490 sites, capacity 8192".
-    An overflowing level keeps its smallest keys, so the encoder sees a slab of the scene, not all of it;
-    the levels above an overflow count only what was kept."""
+    An overflowing level is thinned evenly (``sites.unique_sites``): the encoder sees fewer sites of the
+    whole scene, at a lower density than trained for; the levels above an overflow count only what was
+    kept."""
     lines = []
     strides = sorted(int(k[len("stride"):]) for k in counts if k.startswith("stride"))
     for stride in strides:

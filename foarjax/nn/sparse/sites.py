@@ -7,7 +7,12 @@ with the sentinel key and coordinates 0. The batch index is the leading axis.
 Keys pack the three integer coordinates (in original voxel units, i.e. multiples of the tensor
 stride) into 31 bits: x and y in [-512, 511], z in [-1024, 1023]. At 5 mm voxels that is +-2.56 m
 sideways and +-5.12 m in depth (camera frame), wider than the +-2 m the positional encoding clamps
-to. Ascending key order is lexicographic (x, y, z) order, which fixes every truncation order.
+to. Ascending key order is lexicographic (x, y, z) order.
+
+A level with more distinct sites than its capacity is thinned, not cut: every site is kept or dropped by
+a fixed hash of its key, with the keep probability that fills the capacity with a 2-sigma margin, so the
+kept sites cover the whole scene evenly (a cut would keep the smallest keys: one slab of it). A sample
+that fits keeps every site. Same keys, same sites: the rule is deterministic.
 """
 
 from __future__ import annotations
@@ -66,23 +71,46 @@ class UniqueSites(NamedTuple):
     num_unique: jax.Array     # () int32, distinct valid keys before truncation to capacity
 
 
-def unique_sites(keys: jax.Array, capacity: int) -> UniqueSites:
-    """Distinct keys of one sample (sentinel = invalid), the ``capacity`` smallest kept.
+def key_hash_unit(keys: jax.Array) -> jax.Array:
+    """(...) uint32 keys -> (...) float32 in [0, 1): a fixed integer hash (murmur3's finalizer) of each key,
+    uniform over keys, for thinning an overflowing level."""
+    h = keys.astype(jnp.uint32)
+    h = (h ^ (h >> 16)) * jnp.uint32(0x85EBCA6B)
+    h = (h ^ (h >> 13)) * jnp.uint32(0xC2B2AE35)
+    h = h ^ (h >> 16)
+    return (h >> 8).astype(jnp.float32) * np.float32(1.0 / (1 << 24))
 
-    keys: (N,) uint32. Keys beyond the capacity are dropped (the largest ones, i.e. the highest x),
-    never wrapped into other sites; ``num_unique - capacity`` of them, when positive.
+
+def keep_fraction(num_unique: jax.Array, capacity: int) -> jax.Array:
+    """Share of the distinct sites an overflowing level keeps: (capacity - 2 sqrt(capacity)) / num_unique,
+    so the kept count (binomial) stays within the capacity but for ~2 % of samples; 1 when they fit."""
+    target = max(capacity - 2.0 * float(np.sqrt(capacity)), 1.0)
+    return jnp.where(num_unique > capacity, target / jnp.maximum(num_unique, 1).astype(jnp.float32), 1.0)
+
+
+def unique_sites(keys: jax.Array, capacity: int) -> UniqueSites:
+    """Distinct keys of one sample (sentinel = invalid), at most ``capacity`` of them kept.
+
+    keys: (N,) uint32. When more than ``capacity`` are distinct, each is kept with ``keep_fraction``
+    according to ``key_hash_unit`` (a spatially even thinning, see the module docstring); if the kept ones
+    still exceed the capacity (rare), the largest of them are dropped. Nothing is wrapped into other sites.
     """
+    n = keys.shape[0]
     order = jnp.argsort(keys, stable=True).astype(jnp.int32)
     sorted_keys = keys[order]
     is_valid = sorted_keys != SENTINEL_KEY
     first = jnp.concatenate([jnp.ones((1,), bool), sorted_keys[1:] != sorted_keys[:-1]])
     is_new = is_valid & first
-    rank = jnp.cumsum(is_new.astype(jnp.int32)) - 1
-    kept = is_valid & (rank < capacity)
+    num_unique = jnp.sum(is_new, dtype=jnp.int32)
+    chosen_new = is_new & (key_hash_unit(sorted_keys) < keep_fraction(num_unique, capacity))
+    group = jnp.cumsum(is_new.astype(jnp.int32)) - 1  # which distinct key each sorted entry belongs to
+    group_chosen = jnp.zeros((n,), bool).at[jnp.where(is_new, group, n)].set(chosen_new, mode="drop")
+    rank = jnp.cumsum(chosen_new.astype(jnp.int32)) - 1  # duplicates share their first entry's rank
+    kept = is_valid & group_chosen[jnp.maximum(group, 0)] & (rank < capacity)
     sorted_site = jnp.where(kept, rank, capacity).astype(jnp.int32)
-    write_at = jnp.where(is_new & kept, rank, capacity)
+    write_at = jnp.where(chosen_new & (rank < capacity), rank, capacity)
     site_keys = jnp.full((capacity,), SENTINEL_KEY, jnp.uint32).at[write_at].set(sorted_keys, mode="drop")
-    return UniqueSites(site_keys, order, sorted_site, jnp.sum(is_new, dtype=jnp.int32))
+    return UniqueSites(site_keys, order, sorted_site, num_unique)
 
 
 def sites_from_keys(site_keys: jax.Array) -> SparseSites:

@@ -22,7 +22,7 @@ class VoxelizeStats(NamedTuple):
     """Per-sample bookkeeping of what did not fit; all (B,) int32."""
 
     num_voxels: jax.Array          # distinct occupied voxels before truncation to capacity
-    num_dropped_voxels: jax.Array  # voxels beyond capacity (the ones with the largest keys)
+    num_dropped_voxels: jax.Array  # voxels a full level thinned out (sites.unique_sites)
     num_dropped_points: jax.Array  # valid in-range points that fell into dropped voxels
     num_out_of_range: jax.Array    # valid points whose voxel coordinate is outside the key range
 
@@ -95,7 +95,7 @@ def voxelize(xyz: jax.Array, feats: jax.Array, mask: jax.Array, *, capacity: int
         site_keys, voxel_feats, num_voxels, dropped_points = jax.vmap(one_sample)(keys, feats)
     stats = VoxelizeStats(
         num_voxels=num_voxels,
-        num_dropped_voxels=jnp.maximum(num_voxels - capacity, 0),
+        num_dropped_voxels=num_voxels - jnp.sum(site_keys != SENTINEL_KEY, axis=1, dtype=jnp.int32),
         num_dropped_points=dropped_points,
         num_out_of_range=jnp.sum(mask & ~representable, axis=1, dtype=jnp.int32),
     )
