@@ -5,20 +5,18 @@ import dataclasses
 import json
 import os
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from foarjax import openloop
-from foarjax.checkpoint import save_checkpoint
-from foarjax.config import to_dict
 from foarjax.data import field_specs, open_dataset, write_dataset
 from foarjax.data.normalize import fixed_norm_stats, normalize_actions
 from foarjax.data.pipeline import PipelineConfig
-from foarjax.policy import get, policy_preset
-from foarjax.run_artifacts import RUN_FORMAT_VERSION, TrainedPolicy, write_latest, write_run_config
+from foarjax.policy import policy_preset
+from foarjax.run_artifacts import TrainedPolicy
 from foarjax.sim import make
+from untrained_run import write_untrained_run
 
 HORIZON = 4
 PIPELINE = PipelineConfig(image_size=8, ft_history=12, horizon=HORIZON, crop_frame="camera",
@@ -133,24 +131,11 @@ def test_errors_on_a_dataset_equal_those_of_the_stored_actions(dataset):
 
 
 def _untrained_rise_run(root, task="peel"):
-    """A tiny RISE run folder with random weights (shapes from eval_shape: nothing to compile)."""
-    cfg = policy_preset("tiny", "rise")
-    cfg = dataclasses.replace(cfg, action_horizon=HORIZON) if cfg.action_horizon != HORIZON else cfg
-    params_like, state_like = jax.eval_shape(lambda key: get("rise").init(key, cfg), jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    params = jax.tree_util.tree_map(lambda s: (0.05 * rng.normal(size=s.shape)).astype(s.dtype), params_like)
-    state = jax.tree_util.tree_map(lambda s: np.ones(s.shape, s.dtype), state_like)
+    """A tiny RISE run folder with random weights whose training data is ``root``/data."""
+    cfg = dataclasses.replace(policy_preset("tiny", "rise"), action_horizon=HORIZON)
     pipeline = dataclasses.replace(PIPELINE, image_size=cfg.image_size, ft_history=cfg.ft_history)
-    config = {"format_version": RUN_FORMAT_VERSION, "run": {}, "policy": to_dict(cfg), "train": {},
-              "pipeline": to_dict(pipeline), "norm_stats": fixed_norm_stats(),
-              "task": {"name": task, "config": to_dict(make(task).cfg)},
-              "dataset": {"path": os.path.join(root, "data")}}
-    run_dir = os.path.join(root, "runs", f"{task}-rise-test")
-    save_checkpoint(os.path.join(run_dir, "checkpoints"), params=params, state=state, opt_state={}, step=5,
-                    rng=jax.random.PRNGKey(1), config=config)
-    write_run_config(run_dir, config)
-    write_latest(run_dir)
-    return run_dir
+    return write_untrained_run(root, cfg, pipeline, task, make(task).cfg, step=5,
+                               dataset={"path": os.path.join(root, "data")})
 
 
 def test_cli_writes_json_and_rejects_another_tasks_data(dataset, tmp_path, capsys):

@@ -3,44 +3,21 @@
 import json
 import os
 
-import jax
 import numpy as np
 import pytest
 
 from foarjax import rollout, sim
-from foarjax.checkpoint import save_checkpoint
-from foarjax.config import to_dict
-from foarjax.data.normalize import fixed_norm_stats
 from foarjax.data.pipeline import PipelineConfig
-from foarjax.policy import get, policy_preset
-from foarjax.run_artifacts import RUN_FORMAT_VERSION, write_latest, write_run_config
+from foarjax.policy import policy_preset
 from foarjax.sim.camera import CameraConfig
-
-
-def _untrained_weights(cfg):
-    """Random weights of the policy's shapes (N(0, 0.05) params, unit BatchNorm statistics): an untrained
-    policy without compiling its init, which costs minutes on a loaded 2-core CPU."""
-    params_like, state_like = jax.eval_shape(lambda key: get("foar").init(key, cfg), jax.random.PRNGKey(0))
-    rng = np.random.default_rng(0)
-    params = jax.tree_util.tree_map(lambda s: (0.05 * rng.normal(size=s.shape)).astype(s.dtype), params_like)
-    state = jax.tree_util.tree_map(lambda s: np.ones(s.shape, s.dtype), state_like)
-    return params, state
+from untrained_run import write_untrained_run
 
 
 def _make_run(root, task_name="peel"):
     cfg = policy_preset("tiny", "foar")
-    params, state = _untrained_weights(cfg)
     task_cfg = sim.make("peel", camera=CameraConfig(width=32, height=24)).cfg
     pipeline = PipelineConfig(image_size=cfg.image_size, ft_history=cfg.ft_history, horizon=cfg.action_horizon)
-    config = {"format_version": RUN_FORMAT_VERSION, "run": {}, "policy": to_dict(cfg), "train": {},
-              "pipeline": to_dict(pipeline), "norm_stats": fixed_norm_stats(),
-              "task": {"name": task_name, "config": to_dict(task_cfg)}, "dataset": {}}
-    run_dir = os.path.join(root, "runs", f"{task_name}-foar-test")
-    save_checkpoint(os.path.join(run_dir, "checkpoints"), params=params, state=state, opt_state={}, step=3,
-                    rng=jax.random.PRNGKey(1), config=config)
-    write_run_config(run_dir, config)
-    write_latest(run_dir)
-    return run_dir
+    return write_untrained_run(root, cfg, pipeline, task_name, task_cfg, step=3)
 
 
 @pytest.fixture(scope="module")
