@@ -281,7 +281,7 @@ def test_encoder_matches_dense_reference(train):
         params, state, xyz, feats, mask, weights, train=train)
 
     levels, grid0, occs = reference_inputs(xyz, feats, mask, cfg)
-    last = [levels[-1][b][: cfg.max_tokens] for b in range(batch)]
+    last = [levels[-1][b][ref.thin_sites(levels[-1][b], cfg.max_tokens)] for b in range(batch)]
     last_index = [grid_index(c, cfg.strides[-1]) for c in last]
 
     @jax.jit

@@ -7,9 +7,9 @@
 
 Every level has a static site capacity (``capacity[0]`` voxels at stride 1, ..., ``capacity[-1]`` at
 the last stride). A level that overflows is thinned evenly by a hash of the site keys
-(``sites.unique_sites``). Sites are sorted lexicographically by (x, y, z); when there are more output
-sites than ``max_tokens``, the tokens are the first ones in that order. Both are deterministic and
-counted by ``sparse_site_counts``.
+(``sites.unique_sites``), and so are the last level's sites when there are more than ``max_tokens``
+(the authors keep an arbitrary, hash-ordered subset there too). Tokens stay in lexicographic (x, y, z)
+order. Both rules are deterministic and counted by ``sparse_site_counts``.
 BatchNorm statistics use the valid sites of the whole batch only.
 """
 
@@ -27,7 +27,7 @@ from foarjax.config import lookup_preset
 from foarjax.nn.norm import batch_norm, init_batch_norm
 from foarjax.nn.sparse.conv import init_sparse_conv, linear_sites, sparse_conv, sum_pool
 from foarjax.nn.sparse.kernel_map import exact_site_map, neighbour_map
-from foarjax.nn.sparse.sites import SparseSites, downsample_sites
+from foarjax.nn.sparse.sites import SparseSites, downsample_sites, keep_fraction, key_hash_unit
 from foarjax.nn.sparse.voxelize import voxelize
 
 
@@ -213,12 +213,20 @@ def sparse_encoder(params: dict, state: dict, cfg: SparseEncoderConfig, xyz: jax
 
 
 def _pad_tokens(feats: jax.Array, sites: SparseSites, max_tokens: int):
+    """The last level's sites as ``max_tokens`` tokens: all of them (zero-padded) when they fit, else an even
+    thinning by the site keys' hash (the rule of ``sites.unique_sites``), kept in key order."""
     num = feats.shape[1]
-    if num >= max_tokens:
-        return feats[:, :max_tokens], sites.coords[:, :max_tokens], sites.valid[:, :max_tokens]
-    pad = max_tokens - num
-    return (jnp.pad(feats, ((0, 0), (0, pad), (0, 0))), jnp.pad(sites.coords, ((0, 0), (0, pad), (0, 0))),
-            jnp.pad(sites.valid, ((0, 0), (0, pad))))
+    if num < max_tokens:
+        pad = max_tokens - num
+        return (jnp.pad(feats, ((0, 0), (0, pad), (0, 0))), jnp.pad(sites.coords, ((0, 0), (0, pad), (0, 0))),
+                jnp.pad(sites.valid, ((0, 0), (0, pad))))
+    count = jnp.sum(sites.valid, axis=1, dtype=jnp.int32)
+    chosen = sites.valid & (key_hash_unit(sites.keys) < keep_fraction(count, max_tokens)[:, None])
+    chosen &= jnp.cumsum(chosen, axis=1) <= max_tokens
+    order = jnp.argsort(~chosen, axis=1, stable=True)[:, :max_tokens]  # chosen rows first, in key order
+    valid = jnp.take_along_axis(chosen, order, axis=1)
+    pick = lambda x: jnp.where(valid[..., None], jnp.take_along_axis(x, order[..., None], axis=1), 0)
+    return pick(feats), pick(sites.coords), valid
 
 
 def sparse_site_counts(cfg: SparseEncoderConfig, xyz: jax.Array, mask: jax.Array) -> dict[str, jax.Array]:
