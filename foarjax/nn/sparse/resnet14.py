@@ -27,7 +27,7 @@ from foarjax.config import lookup_preset
 from foarjax.nn.norm import batch_norm, init_batch_norm
 from foarjax.nn.sparse.conv import init_sparse_conv, linear_sites, sparse_conv, sum_pool
 from foarjax.nn.sparse.kernel_map import exact_site_map, neighbour_map
-from foarjax.nn.sparse.sites import SparseSites, downsample_sites, keep_fraction, key_hash_unit
+from foarjax.nn.sparse.sites import SparseSites, downsample_sites, kept_by_hash
 from foarjax.nn.sparse.voxelize import voxelize
 
 
@@ -221,7 +221,7 @@ def _pad_tokens(feats: jax.Array, sites: SparseSites, max_tokens: int):
         return (jnp.pad(feats, ((0, 0), (0, pad), (0, 0))), jnp.pad(sites.coords, ((0, 0), (0, pad), (0, 0))),
                 jnp.pad(sites.valid, ((0, 0), (0, pad))))
     count = jnp.sum(sites.valid, axis=1, dtype=jnp.int32)
-    chosen = sites.valid & (key_hash_unit(sites.keys) < keep_fraction(count, max_tokens)[:, None])
+    chosen = sites.valid & kept_by_hash(sites.keys, count[:, None], max_tokens)
     chosen &= jnp.cumsum(chosen, axis=1) <= max_tokens
     order = jnp.argsort(~chosen, axis=1, stable=True)[:, :max_tokens]  # chosen rows first, in key order
     valid = jnp.take_along_axis(chosen, order, axis=1)

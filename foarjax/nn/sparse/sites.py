@@ -88,6 +88,12 @@ def keep_fraction(num_unique: jax.Array, capacity: int) -> jax.Array:
     return jnp.where(num_unique > capacity, target / jnp.maximum(num_unique, 1).astype(jnp.float32), 1.0)
 
 
+def kept_by_hash(keys: jax.Array, num_sites: jax.Array, capacity: int) -> jax.Array:
+    """(...) bool: the sites an overflowing set of ``num_sites`` (broadcast against ``keys``) keeps by
+    ``key_hash_unit`` < ``keep_fraction``; all True when they fit. The caller still caps the count."""
+    return key_hash_unit(keys) < keep_fraction(num_sites, capacity)
+
+
 def unique_sites(keys: jax.Array, capacity: int) -> UniqueSites:
     """Distinct keys of one sample (sentinel = invalid), at most ``capacity`` of them kept.
 
@@ -95,18 +101,16 @@ def unique_sites(keys: jax.Array, capacity: int) -> UniqueSites:
     according to ``key_hash_unit`` (a spatially even thinning, see the module docstring); if the kept ones
     still exceed the capacity (rare), the largest of them are dropped. Nothing is wrapped into other sites.
     """
-    n = keys.shape[0]
     order = jnp.argsort(keys, stable=True).astype(jnp.int32)
     sorted_keys = keys[order]
     is_valid = sorted_keys != SENTINEL_KEY
     first = jnp.concatenate([jnp.ones((1,), bool), sorted_keys[1:] != sorted_keys[:-1]])
     is_new = is_valid & first
     num_unique = jnp.sum(is_new, dtype=jnp.int32)
-    chosen_new = is_new & (key_hash_unit(sorted_keys) < keep_fraction(num_unique, capacity))
-    group = jnp.cumsum(is_new.astype(jnp.int32)) - 1  # which distinct key each sorted entry belongs to
-    group_chosen = jnp.zeros((n,), bool).at[jnp.where(is_new, group, n)].set(chosen_new, mode="drop")
+    chosen = is_valid & kept_by_hash(sorted_keys, num_unique, capacity)  # duplicates share their key's hash
+    chosen_new = is_new & chosen
     rank = jnp.cumsum(chosen_new.astype(jnp.int32)) - 1  # duplicates share their first entry's rank
-    kept = is_valid & group_chosen[jnp.maximum(group, 0)] & (rank < capacity)
+    kept = chosen & (rank < capacity)
     sorted_site = jnp.where(kept, rank, capacity).astype(jnp.int32)
     write_at = jnp.where(chosen_new & (rank < capacity), rank, capacity)
     site_keys = jnp.full((capacity,), SENTINEL_KEY, jnp.uint32).at[write_at].set(sorted_keys, mode="drop")
