@@ -71,6 +71,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def train_loop_defaults():
+    """The default ``RunConfig`` (imported lazily: the training loop pulls in the data pipeline)."""
+    from foarjax.train_loop import RunConfig
+
+    return RunConfig()
+
+
 def run_changes(args: argparse.Namespace) -> dict:
     """The ``RunConfig`` fields set by flags (flags left out keep the defaults, or the resumed run's)."""
     flags = {"task": args.task, "policy": args.policy, "preset": args.preset, "steps": args.steps,
@@ -85,7 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     _xla_env.add_cpu_xla_flags()
     if args.dry_run:
         try:
-            report = parameter_counts(args.policy, args.preset, args.policy_overrides)
+            defaults = train_loop_defaults()
+            report = parameter_counts(args.policy or defaults.policy, args.preset or defaults.preset,
+                                      args.policy_overrides)
         except ValueError as err:
             print(f"foarjax.train: {err}", file=sys.stderr)
             return 2

@@ -28,7 +28,7 @@ from foarjax.checkpoint import list_checkpoints, load_checkpoint, save_checkpoin
 from foarjax.config import apply_overrides, to_dict
 from foarjax.data.pipeline import PipelineConfig
 from foarjax.policy import PolicyConfig, policy_preset
-from foarjax.train_step import TrainConfig, TrainState, init_train_state, make_train_step
+from foarjax.train_step import TrainConfig, TrainState, init_train_state, init_train_state_on_host, make_train_step
 
 DATA_ROOT = "data"
 DATA_KEY_SALT = 0x5EED  # the batch sampler's key stream is independent of the model's
@@ -365,8 +365,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
         state = restore_train_state(run_dir, like)
         log(f"resuming {run_dir} from step {int(state.step)}")
     else:
-        # one compiled program: run op by op, the init of a FoAR-sized pytree takes tens of seconds on a CPU
-        state = jax.jit(lambda: init_train_state(policy, cfgs.policy, cfgs.train))()
+        state = init_train_state_on_host(policy, cfgs.policy, cfgs.train)
     _truncate_metrics(paths.metrics, int(state.step))
     state = parallel.put_replicated(state, mesh)
     first_step = int(state.step)

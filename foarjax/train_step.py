@@ -18,6 +18,7 @@ import jax.numpy as jnp
 
 from foarjax import optim
 from foarjax.policy import Policy, PolicyConfig
+from foarjax.policy.core import on_host
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +68,13 @@ def init_train_state(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainC
     ema_params = jax.tree_util.tree_map(jnp.copy, params) if train_cfg.ema else None
     return TrainState(params=params, model_state=model_state, opt_state=optim.adamw_init(params),
                       ema_params=ema_params, step=jnp.zeros((), jnp.int32), rng=key_rng)
+
+
+def init_train_state_on_host(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainConfig) -> TrainState:
+    """``init_train_state`` as one program compiled and run on the host CPU, then placed on the default
+    device (``policy.core.on_host``: seconds where the GPU compile took ~100 s; same values on every
+    backend). Place the result with ``parallel.put_replicated`` for data parallelism."""
+    return on_host(jax.jit(lambda: init_train_state(policy, policy_cfg, train_cfg)))
 
 
 def make_train_step(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainConfig

@@ -29,7 +29,7 @@ import numpy as np
 from foarjax import parallel, policy as policy_lib
 from foarjax.policy.config import policy_preset
 from foarjax.policy.synthetic import synthetic_batch
-from foarjax.train_step import TrainConfig, init_train_state, make_train_step
+from foarjax.train_step import TrainConfig, init_train_state_on_host, make_train_step
 
 
 def _parse() -> argparse.Namespace:
@@ -57,7 +57,7 @@ def _make_runner(args, num_devices: int, global_batch: int):
     make_batch = jax.jit(lambda i: synthetic_batch(jax.random.fold_in(jax.random.PRNGKey(7), i), pcfg, global_batch,
                                                    args.num_points),
                          out_shardings=parallel.batch_sharded(mesh))
-    state = parallel.put_replicated(jax.jit(lambda: init_train_state(pol, pcfg, tcfg))(), mesh)
+    state = parallel.put_replicated(init_train_state_on_host(pol, pcfg, tcfg), mesh)
 
     def step(state, index):
         state, metrics = train_step(state, make_batch(jnp.int32(index)))

@@ -2,6 +2,8 @@
 
     python experiments/bench/sparse.py --out sparse.json             # paper preset, 10k/50k/100k points
     python experiments/bench/sparse.py --tiny --out /tmp/sparse.json # seconds on a CPU, checks that it works
+    python experiments/bench/sparse.py --preset small --batch 64 --points 12288 --micro-voxels \
+        --search-methods scan scan_unrolled --out lookup.json         # kernel-map searchsorted methods
 
 Prints a table and writes JSON (atomically). ``encoder_step`` and ``realistic_clouds`` are importable
 by the policy benchmark.
@@ -21,6 +23,7 @@ import numpy as np
 from foarjax.atomic_io import write_json_atomic
 from foarjax.nn.sparse import (init_sparse_encoder, lookup_rows, neighbour_map, sparse_conv, sparse_encoder,
                                sparse_encoder_preset, sparse_site_counts, voxelize)
+from foarjax.nn.sparse import kernel_map
 from foarjax.nn.sparse.kernel_map import kernel_offsets
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
@@ -150,7 +153,12 @@ def main(argv=None):
     parser.add_argument("--preset", default="paper")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--points", type=int, nargs="+", default=[10_000, 50_000, 100_000])
-    parser.add_argument("--micro-voxels", type=int, nargs="+", default=[20_000, 100_000])
+    parser.add_argument("--micro-voxels", type=int, nargs="*", default=[20_000, 100_000],
+                        help="voxel counts of the conv micro-benchmarks (none: skip them)")
+    parser.add_argument("--search-methods", nargs="+", default=[None],
+                        choices=[None, "scan", "scan_unrolled", "sort", "compare_all"],
+                        help="jnp.searchsorted methods for the kernel maps, one encoder run each "
+                             "(default: the backend's choice)")
     parser.add_argument("--repeats", type=int, default=10)
     args = parser.parse_args(argv)
     cfg = sparse_encoder_preset("tiny" if args.tiny else args.preset)
@@ -159,15 +167,20 @@ def main(argv=None):
         cfg = dataclasses.replace(cfg, capacity=(4096, 2048, 1024, 512, 128, 32))
 
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
-    print(f"{'points':>8} {'batch':>6} {'fwd+bwd ms':>11} {'fwd ms':>8} {'compile s':>10}  sites per level (mean)")
+    print(f"{'points':>8} {'batch':>6} {'search':>14} {'fwd+bwd ms':>11} {'fwd ms':>8} {'compile s':>10}  "
+          f"sites per level (mean)")
     encoder_rows = []
-    for num_points in args.points:
-        row = bench_encoder(cfg, args.batch, num_points, args.repeats)
-        encoder_rows.append(row)
-        levels = " ".join(f"{int(row['mean_counts'][f'stride{s}'])}/{int(row['mean_counts'][f'capacity{s}'])}"
-                          for s in cfg.strides)
-        print(f"{num_points:>8} {args.batch:>6} {row['fwd_bwd_ms']:>11.2f} {row['fwd_ms']:>8.2f} "
-              f"{row['compile_s']:>10.1f}  {levels}")
+    for method in args.search_methods:
+        kernel_map.SEARCH_METHOD = method
+        for num_points in args.points:
+            row = {**bench_encoder(cfg, args.batch, num_points, args.repeats),
+                   "search_method": kernel_map.search_method()}
+            encoder_rows.append(row)
+            levels = " ".join(f"{int(row['mean_counts'][f'stride{s}'])}/{int(row['mean_counts'][f'capacity{s}'])}"
+                              for s in cfg.strides)
+            print(f"{num_points:>8} {args.batch:>6} {row['search_method']:>14} {row['fwd_bwd_ms']:>11.2f} "
+                  f"{row['fwd_ms']:>8.2f} {row['compile_s']:>10.1f}  {levels}")
+    kernel_map.SEARCH_METHOD = None
     print(f"\n{'op':<40} {'voxels':>8} {'C':>4} {'ms':>9}")
     micro_rows = []
     for num_voxels in args.micro_voxels:

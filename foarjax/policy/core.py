@@ -61,9 +61,15 @@ class Policy:
             raise ValueError(f"policy {self.name!r} was given a config for {cfg.name!r}")
 
     def init(self, key, cfg: PolicyConfig) -> tuple[dict, dict]:
-        """Params (nested dict, float32, top level = module names) and model state (BatchNorm stats)."""
+        """Params (nested dict, float32, top level = module names) and model state (BatchNorm stats).
+
+        Called outside jit, the init is compiled and run on the host CPU and the result placed on the
+        default device (see ``on_host``); inside a trace it is inlined.
+        """
         self._check_cfg(cfg)
-        return _init_jit(self, key, cfg)
+        if isinstance(key, jax.core.Tracer):
+            return _init_jit(self, key, cfg)
+        return on_host(_init_jit, self, key, cfg)
 
     def loss(self, params, state, cfg: PolicyConfig, batch, key, *, train: bool = True):
         """L_action + alpha * BCE(phi, contact) (the BCE only for a learned predictor). Pure and jittable.
@@ -96,6 +102,23 @@ class Policy:
         """The pure ``(params, state, obs, key) -> (phi, actions)`` sampler, unjitted, for composing."""
         self._check_cfg(cfg)
         return functools.partial(_sample, self, cfg=cfg)
+
+
+def on_host(fn: Callable, *args):
+    """``fn(*args)`` (a jitted function) compiled and run on the host CPU, its outputs then placed on the
+    default device; array arguments are moved to the host first.
+
+    Initialization programs are hundreds of small random ops: XLA compiles them in ~18 s on a 2-core
+    CPU, while the GPU compile of the same FoAR ``small`` train-state init took ~100 s on one NVIDIA
+    H200. Running them on the host also makes a seed give the same params on every backend.
+    """
+    cpu = jax.devices("cpu")[0]
+    args = [jax.device_put(a, cpu) if isinstance(a, jax.Array) else a for a in args]
+    with jax.default_device(cpu):
+        out = fn(*args)
+    if jax.default_backend() == "cpu":
+        return out
+    return jax.device_put(out, jax.devices()[0])
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))

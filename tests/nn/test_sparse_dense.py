@@ -15,6 +15,7 @@ from jax import lax
 
 import nn_numpy_reference as ref
 
+from foarjax.nn.sparse import kernel_map
 from foarjax.nn.sparse import (init_sparse_encoder, neighbour_map, exact_site_map, sparse_conv, sparse_encoder,
                                sparse_encoder_preset, sparse_hierarchy, sum_pool, voxelize)
 
@@ -142,6 +143,25 @@ def test_submanifold_conv_matches_dense(cloud_and_hierarchy, level):
         got, coords = sparse_values(out, sites, b)
         np.testing.assert_allclose(got, from_grid(dense, coords, stride, b), rtol=1e-4, atol=1e-4)
     assert np.all(np.asarray(out)[~np.asarray(sites.valid)] == 0)
+
+
+@pytest.mark.parametrize("method", ["scan", "scan_unrolled", "sort", None])
+def test_neighbour_map_same_for_every_search_method(cloud_and_hierarchy, method, monkeypatch):
+    """Each searchsorted method gives the map a dictionary of the active coordinates gives."""
+    _, hier, _ = cloud_and_hierarchy
+    sites, stride = hier.levels[1], 2
+    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", method)
+    assert kernel_map.search_method() == (method or "scan")  # the CPU's choice
+    got = np.asarray(jax.jit(lambda s: neighbour_map(s, s, 3, stride))(sites))
+    offsets = kernel_map.kernel_offsets(3) * stride
+    num_in = sites.keys.shape[1]
+    for b in range(2):
+        coords, valid = np.asarray(sites.coords[b]), np.asarray(sites.valid[b])
+        row_of = {tuple(c): i for i, c in enumerate(coords) if valid[i]}
+        want = np.array([[row_of.get(tuple(c + o), num_in) if valid[m] else num_in for o in offsets]
+                         for m, c in enumerate(coords)])
+        np.testing.assert_array_equal(got[b], want)
+    assert (got < num_in).sum() > int(np.asarray(sites.valid).sum())  # neighbours beyond the centre found
 
 
 @pytest.mark.parametrize("level", [1, 3])

@@ -57,6 +57,27 @@ def test_init_loss_sample_shapes(name):
     assert set(params) == expected_modules
 
 
+def test_init_on_host_equals_init_inside_jit():
+    """Outside jit ``init`` compiles on the host CPU; inside a trace it is inlined: the same numbers."""
+    from foarjax.train_step import TrainConfig, init_train_state, init_train_state_on_host
+
+    cfg, pol = policy.policy_preset("tiny", "foar"), policy.get("foar")
+    key = jax.random.PRNGKey(3)
+    host = pol.init(key, cfg)
+    traced = jax.jit(lambda k: pol.init(k, cfg))(key)
+    for a, b in zip(jax.tree_util.tree_leaves(host), jax.tree_util.tree_leaves(traced)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert all(leaf.devices() == {jax.devices()[0]} for leaf in jax.tree_util.tree_leaves(host))
+    train_cfg = TrainConfig(ema=True, seed=5)
+    on_host = init_train_state_on_host(pol, cfg, train_cfg)
+    jitted = jax.jit(lambda: init_train_state(pol, cfg, train_cfg))()
+    for a, b in zip(jax.tree_util.tree_leaves(on_host), jax.tree_util.tree_leaves(jitted)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    other = pol.init(jax.random.PRNGKey(4), cfg)
+    assert not np.array_equal(np.asarray(jax.tree_util.tree_leaves(other)[0]),
+                              np.asarray(jax.tree_util.tree_leaves(host)[0]))
+
+
 def test_paper_parameter_counts_match_the_authors():
     foar = train.parameter_counts("foar", "paper")
     by = foar["params_by_module"]
@@ -80,6 +101,10 @@ def test_dry_run_cli_prints_json_last(capsys):
     report = json.loads(last)
     assert report["params_total"] == sum(report["params_by_module"].values()) > 0
     assert train.main(["--policy", "nope", "--dry-run"]) == 2
+    capsys.readouterr()
+    assert train.main(["--dry-run"]) == 0  # the run defaults: foar, small
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (report["policy"], report["preset"]) == ("foar", "small")
 
 
 @pytest.mark.parametrize("preset", sorted(policy.PRESETS))

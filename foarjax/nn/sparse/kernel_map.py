@@ -20,7 +20,18 @@ import numpy as np
 
 from foarjax.nn.sparse.sites import SENTINEL_KEY, SparseSites, encode_keys
 
-SEARCH_METHOD = "scan"
+# jnp.searchsorted's method. "scan" is one while loop of log2(M_in) iterations: fastest on a CPU, but
+# on a GPU every iteration is a kernel launch, a device copy and a host-side loop test (3.7 of the 26 ms
+# FoAR ``small`` train step on one NVIDIA H100 went to it). "scan_unrolled" issues the same ~13
+# iterations as straight-line kernels. None: choose by backend (``search_method``).
+SEARCH_METHOD: str | None = None
+
+
+def search_method() -> str:
+    """The searchsorted method used for kernel maps: ``SEARCH_METHOD`` or, if None, by default backend."""
+    if SEARCH_METHOD is not None:
+        return SEARCH_METHOD
+    return "scan" if jax.default_backend() == "cpu" else "scan_unrolled"
 
 
 def kernel_offsets(kernel_size: int) -> np.ndarray:
@@ -40,7 +51,8 @@ def lookup_rows(input_sites: SparseSites, query_coords: jax.Array, query_valid: 
     num_in = input_sites.keys.shape[1]
     query_keys = encode_keys(query_coords, query_valid)
     flat = query_keys.reshape(query_keys.shape[0], -1)
-    rows = jax.vmap(lambda keys, q: jnp.searchsorted(keys, q, method=SEARCH_METHOD))(input_sites.keys, flat)
+    method = search_method()
+    rows = jax.vmap(lambda keys, q: jnp.searchsorted(keys, q, method=method))(input_sites.keys, flat)
     rows = jnp.minimum(rows, num_in - 1).astype(jnp.int32)
     found = jnp.take_along_axis(input_sites.keys, rows, axis=1) == flat
     # Invalid queries and padding rows both carry the sentinel key: they must not match each other.
