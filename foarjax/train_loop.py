@@ -406,6 +406,11 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                 if stopped_at is not None:
                     log(f"time limit of {run_cfg.time_limit_s:.0f} s reached: stopped at step {step} of "
                         f"{run_cfg.steps} (continue with --resume)")
+                    if step < 0.9 * cfgs.train.total_steps:
+                        log(f"note: the learning-rate schedule (warm-up + cosine over {cfgs.train.total_steps} "
+                            f"steps) is {100 * step / cfgs.train.total_steps:.0f} % done, so the rate never "
+                            f"decayed; for a run that must fit a time limit, pass --steps near what the time "
+                            f"allows (here about {step})")
                     break
     finally:
         metrics_file.close()
@@ -416,6 +421,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     if last_step > first_step + 1:
         steady = (last_step - first_step - 1) * cfgs.train.batch_size / (loop_end - steady_start)
     return {"run_dir": run_dir, "steps": last_step, "planned_steps": run_cfg.steps, "first_step": first_step,
+            "schedule_done": last_step / cfgs.train.total_steps,
             "final": final, "phases_s": phases, "steady_samples_per_s": steady,
             "batch_warnings": batch_warnings,
             "setup_s": setup_s, "total_s": time.perf_counter() - start_time, "devices": mesh.devices.size,
@@ -426,7 +432,10 @@ def summary_table(summary: dict) -> str:
     final = summary["final"]
     steps = f"{summary['first_step']} -> {summary['steps']}"
     if summary.get("planned_steps", summary["steps"]) != summary["steps"]:
-        steps += f" (of {summary['planned_steps']}: time limit)"
+        steps += f" (of {summary['planned_steps']}: time limit"
+        if "schedule_done" in summary:
+            steps += f"; lr schedule {100 * summary['schedule_done']:.0f} % done"
+        steps += ")"
     rows = [("run", summary["run_dir"]), ("steps", steps),
             ("final loss", f"{final.get('loss', float('nan')):.4f}"),
             ("samples/s", f"{final.get('samples_per_s', float('nan')):.1f} (last log window)"),

@@ -102,7 +102,8 @@ def test_time_limit_stops_early_with_a_checkpoint(runs):
     *_, timed = runs
     assert timed["steps"] == 1 and timed["planned_steps"] == STEPS
     assert [s for s, _ in list_checkpoints(artifacts.run_paths(timed["run_dir"]).checkpoints)] == [1]
-    assert "of 4: time limit" in train_loop.summary_table(timed)
+    assert "of 4: time limit; lr schedule 25 % done" in train_loop.summary_table(timed)
+    assert timed["schedule_done"] == 0.25
     with pytest.raises(ValueError, match="time_limit_s"):
         train_loop.RunConfig(time_limit_s=0.0)
 
