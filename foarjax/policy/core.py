@@ -104,6 +104,14 @@ class Policy:
         return functools.partial(_sample, self, cfg=cfg)
 
 
+def host_device():
+    """The first CPU device, or None when the CPU backend is not enabled (``JAX_PLATFORMS`` without cpu)."""
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
+
+
 def on_host(fn: Callable, *args):
     """``fn(*args)`` (a jitted function) compiled and run on the host CPU, its outputs then placed on the
     default device; array arguments are moved to the host first.
@@ -112,7 +120,9 @@ def on_host(fn: Callable, *args):
     CPU, while the GPU compile of the same FoAR ``small`` train-state init took ~100 s on one NVIDIA
     H200. Running them on the host also makes a seed give the same params on every backend.
     """
-    cpu = jax.devices("cpu")[0]
+    cpu = host_device()
+    if cpu is None:  # no CPU backend in this process (e.g. JAX_PLATFORMS=cuda): compile where we are
+        return fn(*args)
     args = [jax.device_put(a, cpu) if isinstance(a, jax.Array) else a for a in args]
     with jax.default_device(cpu):
         out = fn(*args)

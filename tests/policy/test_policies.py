@@ -73,6 +73,11 @@ def test_init_on_host_equals_init_inside_jit():
     jitted = jax.jit(lambda: init_train_state(pol, cfg, train_cfg))()
     for a, b in zip(jax.tree_util.tree_leaves(on_host), jax.tree_util.tree_leaves(jitted)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.MonkeyPatch.context() as patch:  # a process without a CPU backend compiles where it is
+        patch.setattr(policy.core, "host_device", lambda: None)
+        fallback = pol.init(key, cfg)
+    for a, b in zip(jax.tree_util.tree_leaves(host), jax.tree_util.tree_leaves(fallback)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     other = pol.init(jax.random.PRNGKey(4), cfg)
     assert not np.array_equal(np.asarray(jax.tree_util.tree_leaves(other)[0]),
                               np.asarray(jax.tree_util.tree_leaves(host)[0]))
