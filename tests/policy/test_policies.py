@@ -57,30 +57,33 @@ def test_init_loss_sample_shapes(name):
     assert set(params) == expected_modules
 
 
+def test_on_host_runs_on_the_cpu_and_matches_a_direct_call(monkeypatch):
+    fn = jax.jit(lambda key, scale: jax.random.normal(key, (5, 3)) * scale)
+    key, scale = jax.random.PRNGKey(1), jnp.float32(2.0)
+    got = policy.core.on_host(fn, key, scale)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(fn(key, scale)))
+    assert got.devices() == {jax.devices()[0]}
+    monkeypatch.setattr(policy.core, "host_device", lambda: None)  # a process without a CPU backend
+    np.testing.assert_array_equal(np.asarray(policy.core.on_host(fn, key, scale)), np.asarray(got))
+
+
 def test_init_on_host_equals_init_inside_jit():
     """Outside jit ``init`` compiles on the host CPU; inside a trace it is inlined: the same numbers."""
-    from foarjax.train_step import TrainConfig, init_train_state, init_train_state_on_host
+    from foarjax.train_step import TrainConfig, init_train_state
 
-    cfg, pol = policy.policy_preset("tiny", "foar"), policy.get("foar")
-    key = jax.random.PRNGKey(3)
-    host = pol.init(key, cfg)
-    traced = jax.jit(lambda k: pol.init(k, cfg))(key)
-    for a, b in zip(jax.tree_util.tree_leaves(host), jax.tree_util.tree_leaves(traced)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert all(leaf.devices() == {jax.devices()[0]} for leaf in jax.tree_util.tree_leaves(host))
+    # rise: no ResNet18, so each init compile takes ~10 s on a 2-core CPU, not ~20 s
+    cfg, pol = policy.policy_preset("tiny", "rise"), policy.get("rise")
     train_cfg = TrainConfig(ema=True, seed=5)
-    on_host = init_train_state_on_host(pol, cfg, train_cfg)
-    jitted = jax.jit(lambda: init_train_state(pol, cfg, train_cfg))()
-    for a, b in zip(jax.tree_util.tree_leaves(on_host), jax.tree_util.tree_leaves(jitted)):
+    key_init = jax.random.split(jax.random.PRNGKey(train_cfg.seed))[0]  # init_train_state's key for params
+    host, _ = pol.init(key_init, cfg)
+    traced = jax.jit(lambda: init_train_state(pol, cfg, train_cfg))().params
+    leaves = jax.tree_util.tree_leaves(host)
+    assert len(leaves) == len(jax.tree_util.tree_leaves(traced)) > 10
+    for a, b in zip(leaves, jax.tree_util.tree_leaves(traced)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    with pytest.MonkeyPatch.context() as patch:  # a process without a CPU backend compiles where it is
-        patch.setattr(policy.core, "host_device", lambda: None)
-        fallback = pol.init(key, cfg)
-    for a, b in zip(jax.tree_util.tree_leaves(host), jax.tree_util.tree_leaves(fallback)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    other = pol.init(jax.random.PRNGKey(4), cfg)
-    assert not np.array_equal(np.asarray(jax.tree_util.tree_leaves(other)[0]),
-                              np.asarray(jax.tree_util.tree_leaves(host)[0]))
+    other, _ = pol.init(jax.random.PRNGKey(4), cfg)
+    other_leaves = jax.tree_util.tree_leaves(other)
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(other_leaves, leaves))
 
 
 def test_paper_parameter_counts_match_the_authors():
