@@ -408,9 +408,9 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                         f"{run_cfg.steps} (continue with --resume)")
                     if step < 0.9 * cfgs.train.total_steps:
                         log(f"note: the learning-rate schedule (warm-up + cosine over {cfgs.train.total_steps} "
-                            f"steps) is {100 * step / cfgs.train.total_steps:.0f} % done, so the rate never "
-                            f"decayed; for a run that must fit a time limit, pass --steps near what the time "
-                            f"allows (here about {step})")
+                            f"steps) is {100 * step / cfgs.train.total_steps:.0f} % done and the rate is still "
+                            f"{final['lr'] / cfgs.train.lr:.0%} of its peak; for a run that must fit a time "
+                            f"limit, pass --steps near what the time allows (here about {step})")
                     break
     finally:
         metrics_file.close()

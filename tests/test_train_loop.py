@@ -34,7 +34,9 @@ def runs(tmp_path_factory):
     full = train_loop.train(train_loop.resolve_configs(run_cfg("full", STEPS), overrides), **quiet)
     # A time budget that is spent by the first metric line: the run checkpoints step 1 and stops.
     timed_cfg = dataclasses.replace(run_cfg("timed", STEPS), time_limit_s=1e-6)
-    timed = train_loop.train(train_loop.resolve_configs(timed_cfg, overrides), **quiet)
+    timed_log = []
+    timed = train_loop.train(train_loop.resolve_configs(timed_cfg, overrides), progress=False, log=timed_log.append)
+    timed["log_lines"] = timed_log
     train_loop.train(train_loop.resolve_configs(run_cfg("split", STEPS // 2), overrides), **quiet)
     # Resuming takes the saved configs; only the number of steps is extended.
     resumed = train_loop.train(train_loop.resume_configs(str(tmp / "runs" / "split"), {"steps": STEPS}),
@@ -104,6 +106,8 @@ def test_time_limit_stops_early_with_a_checkpoint(runs):
     assert [s for s, _ in list_checkpoints(artifacts.run_paths(timed["run_dir"]).checkpoints)] == [1]
     assert "of 4: time limit; lr schedule 25 % done" in train_loop.summary_table(timed)
     assert timed["schedule_done"] == 0.25
+    note = [line for line in timed["log_lines"] if "learning-rate schedule" in line]
+    assert len(note) == 1 and "25 % done" in note[0] and "pass --steps" in note[0]
     with pytest.raises(ValueError, match="time_limit_s"):
         train_loop.RunConfig(time_limit_s=0.0)
 
