@@ -113,6 +113,14 @@ def bench_demos(task, num: int, steps: int | None) -> dict:
             "steps": int(episodes["phase"].shape[1]), "seconds": round(seconds, 1),
             "success_rate": float(np.mean(episodes["success"]))}
 
+def _guarded(run, what: str, task_name: str, num_envs: int) -> dict:
+    """One table row; a failure (e.g. out of device memory at 8192 envs) becomes a row with its error."""
+    try:
+        return run()
+    except Exception as err:  # noqa: BLE001 -- the table should keep the rows that did run
+        return {"what": what, "task": task_name, "envs": num_envs, "error": f"{type(err).__name__}: {err}"}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", default="wipe", help="comma-separated task names (e.g. wipe,wipe_general,peel,chop)")
@@ -135,13 +143,21 @@ def main() -> None:
     for name in args.tasks.split(","):
         task = sim.make(name)
         for num_envs in envs:
-            rows = [bench_mjx(task, num_envs, args.steps, r, args.reps) for r in renders]
+            runs = [(f"mjx{' + rgbd' if r else ''}", lambda r=r: bench_mjx(task, num_envs, args.steps, r, args.reps))
+                    for r in renders]
             if args.threads > 0:
-                rows.append(bench_mujoco_c(task, num_envs, args.steps, args.threads))
-            for row in rows:
-                print(f"{row['what']:<34} {row['task']:<13} {row['envs']:>6} {row['compile_s']:>9.1f} "
-                      f"{row['control_steps_per_s']:>11.1f} {row['physics_steps_per_s']:>12.0f}", flush=True)
+                runs.append((f"mujoco C rollout, {args.threads} threads",
+                             lambda: bench_mujoco_c(task, num_envs, args.steps, args.threads)))
+            for what, run in runs:
+                row = _guarded(run, what, name, num_envs)
+                if "error" in row:
+                    print(f"{what:<34} {name:<13} {num_envs:>6}  failed: {row['error'][:80]}", flush=True)
+                else:
+                    print(f"{row['what']:<34} {row['task']:<13} {row['envs']:>6} {row['compile_s']:>9.1f} "
+                          f"{row['control_steps_per_s']:>11.1f} {row['physics_steps_per_s']:>12.0f}", flush=True)
                 result["rows"].append(row)
+                if args.out:  # after every row: a run cut off by a time limit keeps what it measured
+                    write_json_atomic(args.out, result)
         if args.demos:
             row = bench_demos(task, args.demos, args.demo_steps)
             print(f"{row['what']:<34} {row['task']:<13} {row['envs']:>6} {row['seconds']:>9.1f} s "

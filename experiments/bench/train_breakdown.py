@@ -29,6 +29,8 @@ import gzip
 import importlib.util
 import json
 import os
+import concurrent.futures
+import time
 
 import jax
 import jax.numpy as jnp
@@ -39,7 +41,8 @@ from foarjax import optim
 from foarjax.policy import blocks
 from foarjax.policy.head import action_loss
 from foarjax.policy.synthetic import synthetic_batch
-from foarjax.train_step import TrainConfig, init_train_state, make_train_step
+from foarjax.nn.sparse import kernel_map
+from foarjax.train_step import TrainConfig, init_train_state_on_host, make_train_step
 
 
 # jax.named_scope names the policy code puts around its blocks (see foarjax/policy), most specific first.
@@ -184,11 +187,45 @@ def profile_top_kernels(trace_dir: str, top: int) -> tuple[list[dict], list[dict
     return kernels, by_scope
 
 
+def compile_step_variants(pol, cfg, train_state, batches: list[int], methods: list[str], points: int) -> dict:
+    """{(batch size, search method): (synthetic batch, compiled step, compile s)}, compiled concurrently.
+
+    Tracing reads ``kernel_map.SEARCH_METHOD``, so each variant is traced in turn with it set; XLA's
+    compilations then run in threads (they release the GIL), so N variants cost about one compile's wall
+    time on a many-core host instead of N.
+    """
+    lowered = {}
+    saved = kernel_map.SEARCH_METHOD
+    try:
+        for size in batches:
+            batch = synthetic_batch(jax.random.PRNGKey(1), cfg, size, points)
+            step_cfg = TrainConfig(batch_size=size, warmup_steps=10, total_steps=1000, ema=True)
+            for method in methods:
+                kernel_map.SEARCH_METHOD = method
+                step = jax.jit(make_train_step(pol, cfg, step_cfg), donate_argnums=0)  # a fresh trace cache
+                lowered[(size, method)] = (batch, step.lower(train_state, batch))
+    finally:
+        kernel_map.SEARCH_METHOD = saved
+
+    def compile_one(item):
+        start = time.perf_counter()
+        compiled = item[1].compile()
+        return item[0], compiled, time.perf_counter() - start
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(lowered)) as pool:
+        done = list(pool.map(compile_one, lowered.values()))
+    return dict(zip(lowered, done))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", default="foar", choices=policy.POLICY_NAMES)
     parser.add_argument("--preset", default="small", choices=sorted(policy.PRESETS))
-    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--batch", default="64", help="batch size, or a comma list (one compiled step each; the "
+                        "first is the one profiled and broken down)")
+    parser.add_argument("--search-methods", nargs="+", choices=("scan", "scan_unrolled", "sort", "compare_all"), default=None,
+                        help="kernel-map searchsorted methods to time the whole step with (default: the backend's)")
+    parser.add_argument("--no-blocks", action="store_true", help="time only the whole step(s), not each block")
     parser.add_argument("--points", type=int, default=8_000, help="points per cloud")
     parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     parser.add_argument("--repeats", type=int, default=10)
@@ -199,27 +236,37 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = dataclasses.replace(policy.policy_preset(args.preset, args.policy), compute_dtype=args.dtype)
     pol = policy.get(cfg.name)
-    train_cfg = TrainConfig(batch_size=args.batch, warmup_steps=10, total_steps=1000, ema=True)
-    train_state = init_train_state(pol, cfg, train_cfg)
-    batch = synthetic_batch(jax.random.PRNGKey(1), cfg, args.batch, args.points)
-    result = {"policy": cfg.name, "preset": args.preset, "dtype": args.dtype, "batch": args.batch,
+    batches = [int(b) for b in str(args.batch).split(",") if b]
+    methods = args.search_methods or [kernel_map.search_method()]
+    train_cfg = TrainConfig(batch_size=batches[0], warmup_steps=10, total_steps=1000, ema=True)
+    train_state = init_train_state_on_host(pol, cfg, train_cfg)
+    result = {"policy": cfg.name, "preset": args.preset, "dtype": args.dtype, "batch": batches[0],
               "points": args.points, "device": str(jax.devices()[0].device_kind), "jax": jax.__version__}
-
-    step = jax.jit(make_train_step(pol, cfg, train_cfg), donate_argnums=0)
+    variants = compile_step_variants(pol, cfg, train_state, batches, methods, args.points)
     holder = {"state": train_state}
+    rows_by_variant = result["train_step_variants"] = []
+    for (size, method), (batch, compiled, compile_s) in variants.items():
+        def one_step(compiled=compiled, batch=batch):
+            holder["state"], metrics = compiled(holder["state"], batch)
+            return metrics["loss"]
+
+        first, step_ms = median_ms(one_step, args.repeats)
+        row = {"batch": size, "search_method": method, "compile_s": compile_s, "first_call_s": first,
+               "ms": step_ms, "samples_per_s": size / step_ms * 1e3, **cost_of(compiled)}
+        rows_by_variant.append(row)
+        print(f"whole train step, batch {size}, search {method}: {step_ms:.2f} ms = "
+              f"{row['samples_per_s']:.0f} samples/s (compile {compile_s:.1f} s)", flush=True)
+        write_json_atomic(args.out, result)  # each part is saved as it finishes: a cut-off run keeps the rest
+    first_row = rows_by_variant[0]
+    step_ms = first_row["ms"]
+    step_cost = {k: first_row[k] for k in ("gflop", "gbytes_accessed")}
+    result["train_step"] = {k: first_row[k] for k in ("first_call_s", "ms", "samples_per_s")} | step_cost
+    batch, compiled, _ = next(iter(variants.values()))
 
     def one_step():
-        if "compiled" not in holder:
-            holder["compiled"] = step.lower(holder["state"], batch).compile()
-        holder["state"], metrics = holder["compiled"](holder["state"], batch)
+        holder["state"], metrics = compiled(holder["state"], batch)
         return metrics["loss"]
 
-    first, step_ms = median_ms(one_step, args.repeats)
-    step_cost = cost_of(holder["compiled"])
-    result["train_step"] = {"first_call_s": first, "ms": step_ms, "samples_per_s": args.batch / step_ms * 1e3,
-                            **step_cost}
-    print(f"whole train step {step_ms:.2f} ms (first call {first:.1f} s)", flush=True)
-    write_json_atomic(args.out, result)  # each part is saved as it finishes: a cut-off run keeps the rest
     if args.profile:  # before the per-block programs, whose compilation takes longer than the trace
         jax.block_until_ready(one_step())
         with jax.profiler.trace(args.profile, create_perfetto_trace=True):
@@ -228,6 +275,9 @@ def main(argv: list[str] | None = None) -> int:
         result["profile_dir"] = args.profile
         result["top_kernels"], result["device_time_by_scope"] = profile_top_kernels(args.profile, args.top)
         write_json_atomic(args.out, result)
+    if args.no_blocks:
+        print(f"wrote {args.out}")
+        return 0
     state = holder["state"]
     obs = {k: v for k, v in batch.items() if k not in ("action", "contact")}
     rows = result["blocks"] = []
