@@ -156,9 +156,8 @@ def main(argv=None):
     parser.add_argument("--micro-voxels", type=int, nargs="*", default=[20_000, 100_000],
                         help="voxel counts of the conv micro-benchmarks (none: skip them)")
     parser.add_argument("--search-methods", nargs="+", default=[None],
-                        choices=[None, "scan", "scan_unrolled", "sort", "compare_all"],
-                        help="jnp.searchsorted methods for the kernel maps, one encoder run each "
-                             "(default: the backend's choice)")
+                        choices=[None, *kernel_map.SEARCH_METHODS],
+                        help="kernel-map search methods, one encoder run each (default: the backend's choice)")
     parser.add_argument("--repeats", type=int, default=10)
     args = parser.parse_args(argv)
     cfg = sparse_encoder_preset("tiny" if args.tiny else args.preset)

@@ -223,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", default="small", choices=sorted(policy.PRESETS))
     parser.add_argument("--batch", default="64", help="batch size, or a comma list (one compiled step each; the "
                         "first is the one profiled and broken down)")
-    parser.add_argument("--search-methods", nargs="+", choices=("scan", "scan_unrolled", "sort", "compare_all"), default=None,
+    parser.add_argument("--search-methods", nargs="+", choices=kernel_map.SEARCH_METHODS, default=None,
                         help="kernel-map searchsorted methods to time the whole step with (default: the backend's)")
     parser.add_argument("--no-blocks", action="store_true", help="time only the whole step(s), not each block")
     parser.add_argument("--points", type=int, default=8_000, help="points per cloud")

@@ -145,9 +145,9 @@ def test_submanifold_conv_matches_dense(cloud_and_hierarchy, level):
     assert np.all(np.asarray(out)[~np.asarray(sites.valid)] == 0)
 
 
-@pytest.mark.parametrize("method", ["scan", "scan_unrolled", "sort", None])
+@pytest.mark.parametrize("method", ["scan", "scan_unrolled", "sort", "bisect_flat", None])
 def test_neighbour_map_same_for_every_search_method(cloud_and_hierarchy, method, monkeypatch):
-    """Each searchsorted method gives the map a dictionary of the active coordinates gives."""
+    """Each search method gives the map a dictionary of the active coordinates gives."""
     _, hier, _ = cloud_and_hierarchy
     sites, stride = hier.levels[1], 2
     monkeypatch.setattr(kernel_map, "SEARCH_METHOD", method)
@@ -162,6 +162,29 @@ def test_neighbour_map_same_for_every_search_method(cloud_and_hierarchy, method,
                          for m, c in enumerate(coords)])
         np.testing.assert_array_equal(got[b], want)
     assert (got < num_in).sum() > int(np.asarray(sites.valid).sum())  # neighbours beyond the centre found
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 9, 64, 100])
+def test_count_below_equals_numpy_searchsorted_left(n):
+    """Per row, the flat bisection gives numpy's leftmost insertion index: duplicates, the sentinel
+    padding, queries below all keys, equal to the last key and above every key."""
+    rng = np.random.default_rng(n)
+    rows = 3
+    keys = np.sort(rng.integers(0, 50, size=(rows, n)).astype(np.uint32), axis=1)
+    keys[0, n // 2:] = kernel_map.SENTINEL_KEY  # a padded row
+    queries = np.concatenate([rng.integers(0, 55, size=(rows, 40)).astype(np.uint32), keys[:, :3],
+                              np.full((rows, 2), kernel_map.SENTINEL_KEY, np.uint32),
+                              np.zeros((rows, 1), np.uint32)], axis=1)
+    got = np.asarray(jax.jit(kernel_map.count_below)(jnp.asarray(keys), jnp.asarray(queries)))
+    want = np.stack([np.searchsorted(keys[b], queries[b], side="left") for b in range(rows)])
+    np.testing.assert_array_equal(got, want)
+    assert got.dtype == np.int32
+
+
+def test_unknown_search_method_is_named(monkeypatch):
+    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", "binary")
+    with pytest.raises(ValueError, match="unknown kernel-map search method 'binary'"):
+        kernel_map.search_method()
 
 
 @pytest.mark.parametrize("level", [1, 3])

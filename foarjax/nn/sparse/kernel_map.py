@@ -20,18 +20,57 @@ import numpy as np
 
 from foarjax.nn.sparse.sites import SENTINEL_KEY, SparseSites, encode_keys
 
-# jnp.searchsorted's method. "scan" is one while loop of log2(M_in) iterations: fastest on a CPU, but
-# on a GPU every iteration is a kernel launch, a device copy and a host-side loop test (3.7 of the 26 ms
-# FoAR ``small`` train step on one NVIDIA H100 went to it). "scan_unrolled" issues the same ~13
-# iterations as straight-line kernels. None: choose by backend (``search_method``).
+# How the kernel maps search the sorted keys (None: by backend, see ``search_method``).
+# - "scan" (jnp.searchsorted under vmap): one while loop of log2(M_in) probes. Fastest on a CPU (FoAR
+#   ``small`` encoder fwd+bwd, batch 64, 12 288 points, 2-core CPU: 4.8 s, against 5.8 s for
+#   "bisect_flat" and 8.8 s for "scan_unrolled"). On a GPU every iteration is its own kernel launch
+#   (3.7 of the 26 ms FoAR ``small`` train step on one NVIDIA H100 went to it).
+# - "scan_unrolled", "sort", "compare_all": the other jnp.searchsorted methods, for benchmarks. Vmapped,
+#   each probe is a batched gather whose index array (an iota of the batch index beside each position)
+#   XLA constant-folds into a constant of B x queries x 2 words: 113 MB per probe for a FoAR ``small``
+#   level at batch 64, which slows compilation (seen on the CPU and on one NVIDIA H100).
+# - "bisect_flat" (``count_below``): our binary search, unrolled, over the batch's keys flattened to one
+#   array, so every probe is a plain 1-D gather and nothing is constant-folded. The GPU default; its GPU
+#   speed against the others is not measured yet (experiments/bench/train_breakdown.py --search-methods).
+SEARCH_METHODS = ("bisect_flat", "scan", "scan_unrolled", "sort", "compare_all")
 SEARCH_METHOD: str | None = None
 
 
 def search_method() -> str:
-    """The searchsorted method used for kernel maps: ``SEARCH_METHOD`` or, if None, by default backend."""
-    if SEARCH_METHOD is not None:
-        return SEARCH_METHOD
-    return "scan" if jax.default_backend() == "cpu" else "scan_unrolled"
+    """The kernel maps' search method: ``SEARCH_METHOD``, or by backend ("scan" on CPU, else "bisect_flat")."""
+    if SEARCH_METHOD is None:
+        return "scan" if jax.default_backend() == "cpu" else "bisect_flat"
+    if SEARCH_METHOD not in SEARCH_METHODS:
+        raise ValueError(f"unknown kernel-map search method {SEARCH_METHOD!r}; expected one of {SEARCH_METHODS}")
+    return SEARCH_METHOD
+
+
+def count_below(keys: jax.Array, queries: jax.Array) -> jax.Array:
+    """(B, N) keys ascending along each row, (B, Q) queries -> (B, Q) int32 number of the row's keys < query.
+
+    That is ``searchsorted(keys[b], queries[b], side="left")`` for every row b, computed as a binary search
+    by powers of two (log2 N + 1 probes, unrolled) over the rows flattened to one array.
+    """
+    num_rows, n = keys.shape
+    flat = keys.reshape(-1)
+    row_start = jnp.arange(num_rows, dtype=jnp.int32)[:, None] * n
+    count = jnp.zeros(queries.shape, jnp.int32)
+    step = 1 << (n.bit_length() - 1) if n else 0  # the largest power of two <= n
+    while step:  # static: one probe per bit of n
+        candidate = count + step
+        in_row = candidate <= n
+        probe = flat.at[jnp.where(in_row, row_start + candidate - 1, 0)].get(mode="promise_in_bounds")
+        count = jnp.where(in_row & (probe < queries), candidate, count)
+        step >>= 1
+    return count
+
+
+def _first_not_below(keys: jax.Array, queries: jax.Array) -> jax.Array:
+    """(B, N), (B, Q) -> (B, Q) int32 leftmost insertion row of each query, by ``search_method()``."""
+    method = search_method()
+    if method == "bisect_flat":
+        return count_below(keys, queries)
+    return jax.vmap(lambda k, q: jnp.searchsorted(k, q, method=method))(keys, queries).astype(jnp.int32)
 
 
 def kernel_offsets(kernel_size: int) -> np.ndarray:
@@ -51,10 +90,9 @@ def lookup_rows(input_sites: SparseSites, query_coords: jax.Array, query_valid: 
     num_in = input_sites.keys.shape[1]
     query_keys = encode_keys(query_coords, query_valid)
     flat = query_keys.reshape(query_keys.shape[0], -1)
-    method = search_method()
-    rows = jax.vmap(lambda keys, q: jnp.searchsorted(keys, q, method=method))(input_sites.keys, flat)
-    rows = jnp.minimum(rows, num_in - 1).astype(jnp.int32)
-    found = jnp.take_along_axis(input_sites.keys, rows, axis=1) == flat
+    rows = jnp.minimum(_first_not_below(input_sites.keys, flat), num_in - 1)
+    row_start = jnp.arange(flat.shape[0], dtype=jnp.int32)[:, None] * num_in
+    found = input_sites.keys.reshape(-1).at[row_start + rows].get(mode="promise_in_bounds") == flat
     # Invalid queries and padding rows both carry the sentinel key: they must not match each other.
     found = found & (flat != SENTINEL_KEY)
     return jnp.where(found, rows, num_in).reshape(query_keys.shape)
