@@ -187,12 +187,13 @@ def profile_top_kernels(trace_dir: str, top: int) -> tuple[list[dict], list[dict
     return kernels, by_scope
 
 
-def compile_step_variants(pol, cfg, train_state, batches: list[int], methods: list[str], points: int) -> dict:
-    """{(batch size, search method): (synthetic batch, compiled step, compile s)}, compiled concurrently.
+def compiled_step_variants(pol, cfg, train_state, batches: list[int], methods: list[str], points: int,
+                           workers: int):
+    """Yield ((batch size, search method), synthetic batch, compiled step, compile s) as each compile ends.
 
     Tracing reads ``kernel_map.SEARCH_METHOD``, so each variant is traced in turn with it set; XLA's
-    compilations then run in threads (they release the GIL), so N variants cost about one compile's wall
-    time on a many-core host instead of N.
+    compilations then run in up to ``workers`` threads (they release the GIL). A variant is yielded, to be
+    timed, as soon as it is compiled, so a run cut off by a time limit still has the first ones.
     """
     lowered = {}
     saved = kernel_map.SEARCH_METHOD
@@ -207,14 +208,14 @@ def compile_step_variants(pol, cfg, train_state, batches: list[int], methods: li
     finally:
         kernel_map.SEARCH_METHOD = saved
 
-    def compile_one(item):
+    def compile_one(key):
         start = time.perf_counter()
-        compiled = item[1].compile()
-        return item[0], compiled, time.perf_counter() - start
+        compiled = lowered[key][1].compile()
+        return key, lowered[key][0], compiled, time.perf_counter() - start
 
-    with concurrent.futures.ThreadPoolExecutor(max_workers=len(lowered)) as pool:
-        done = list(pool.map(compile_one, lowered.values()))
-    return dict(zip(lowered, done))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        for future in concurrent.futures.as_completed([pool.submit(compile_one, key) for key in lowered]):
+            yield future.result()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -225,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
                         "first is the one profiled and broken down)")
     parser.add_argument("--search-methods", nargs="+", choices=kernel_map.SEARCH_METHODS, default=None,
                         help="kernel-map searchsorted methods to time the whole step with (default: the backend's)")
+    parser.add_argument("--compile-workers", type=int, default=2,
+                        help="variants compiled at once (each compile also uses several threads itself)")
     parser.add_argument("--no-blocks", action="store_true", help="time only the whole step(s), not each block")
     parser.add_argument("--points", type=int, default=8_000, help="points per cloud")
     parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
@@ -242,10 +245,11 @@ def main(argv: list[str] | None = None) -> int:
     train_state = init_train_state_on_host(pol, cfg, train_cfg)
     result = {"policy": cfg.name, "preset": args.preset, "dtype": args.dtype, "batch": batches[0],
               "points": args.points, "device": str(jax.devices()[0].device_kind), "jax": jax.__version__}
-    variants = compile_step_variants(pol, cfg, train_state, batches, methods, args.points)
-    holder = {"state": train_state}
+    holder, variants = {"state": train_state}, {}
     rows_by_variant = result["train_step_variants"] = []
-    for (size, method), (batch, compiled, compile_s) in variants.items():
+    for (size, method), batch, compiled, compile_s in compiled_step_variants(
+            pol, cfg, train_state, batches, methods, args.points, args.compile_workers):
+        variants[(size, method)] = (batch, compiled)
         def one_step(compiled=compiled, batch=batch):
             holder["state"], metrics = compiled(holder["state"], batch)
             return metrics["loss"]
@@ -257,11 +261,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"whole train step, batch {size}, search {method}: {step_ms:.2f} ms = "
               f"{row['samples_per_s']:.0f} samples/s (compile {compile_s:.1f} s)", flush=True)
         write_json_atomic(args.out, result)  # each part is saved as it finishes: a cut-off run keeps the rest
-    first_row = rows_by_variant[0]
+    first_key = (batches[0], methods[0])  # the variant profiled and broken down
+    first_row = next(r for r in rows_by_variant if (r["batch"], r["search_method"]) == first_key)
     step_ms = first_row["ms"]
     step_cost = {k: first_row[k] for k in ("gflop", "gbytes_accessed")}
     result["train_step"] = {k: first_row[k] for k in ("first_call_s", "ms", "samples_per_s")} | step_cost
-    batch, compiled, _ = next(iter(variants.values()))
+    batch, compiled = variants[first_key]
 
     def one_step():
         holder["state"], metrics = compiled(holder["state"], batch)
