@@ -27,8 +27,8 @@ from foarjax.nn.sparse.sites import SENTINEL_KEY, SparseSites, encode_keys
 #   (3.7 of the 26 ms FoAR ``small`` train step on one NVIDIA H100 went to it).
 # - "scan_unrolled", "sort", "compare_all": the other jnp.searchsorted methods, for benchmarks. Vmapped,
 #   each probe is a batched gather whose index array (an iota of the batch index beside each position)
-#   XLA constant-folds into a constant of B x queries x 2 words: 113 MB per probe for a FoAR ``small``
-#   level at batch 64, which slows compilation (seen on the CPU and on one NVIDIA H100).
+#   XLA constant-folds into a constant of B x queries x 2 words (113 MB for one FoAR ``small`` level
+#   at batch 64), which slows compilation (seen on the CPU and on one NVIDIA H100).
 # - "bisect_flat" (``count_below``): our binary search, unrolled, over the batch's keys flattened to one
 #   array, so every probe is a plain 1-D gather and nothing is constant-folded. The GPU default; its GPU
 #   speed against the others is not measured yet (experiments/bench/train_breakdown.py --search-methods).
