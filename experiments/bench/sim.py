@@ -2,7 +2,12 @@
 rendering, for the full task scenes driven by their experts, plus MuJoCo C (``mujoco.rollout``, all host
 threads) on the same scene as the anchor, and the time to collect demonstrations (compile included).
 
+The timed steps start ``--start-step`` expert control steps into the episodes (0: from reset, the reach
+phase; e.g. 90 for wipe: tool grasped, pad pressed on the board). MuJoCo C starts from the same MJX
+states (weld pose and switch included) and holds their servo setpoints, so both run the same contacts.
+
     python experiments/bench/sim.py --envs 1,8,64,512,1024,4096,8192 --steps 10 --out sim_bench.json
+    python experiments/bench/sim.py --envs 1,8192 --steps 10 --start-step 90 --out sim_contact.json
     python experiments/bench/sim.py --envs 1,8 --steps 2 --demos 2 --demo-steps 3   # CPU smoke run
 
 Prints a table and writes JSON (``--out``, written atomically).
@@ -11,6 +16,7 @@ Prints a table and writes JSON (``--out``, written atomically).
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import platform
 import time
@@ -50,13 +56,21 @@ def _control_loop(task, steps: int, render: bool):
     return jax.jit(jax.vmap(one_env))
 
 
-def bench_mjx(task, num_envs: int, steps: int, render: bool, reps: int) -> dict:
+def expert_states(task, num_envs: int, start_step: int):
+    """(states, expert states) of ``num_envs`` seeds after ``start_step`` untimed expert control steps."""
     expert = get_expert(task.name)
     cfg = expert.default_expert_config()
     keys = keys_from_seeds(np.arange(num_envs))
     reset_keys, expert_keys = jax.vmap(lambda k: jax.random.split(k))(keys).transpose(1, 0, 2)
     states = jax.jit(jax.vmap(task.reset))(reset_keys)
     es = jax.jit(jax.vmap(lambda k, s: expert.init_expert(k, task, s, cfg)))(expert_keys, states)
+    if start_step > 0:  # e.g. into the contact phase, so the timed steps are contact-rich
+        states, es, _ = _control_loop(task, start_step, render=False)(states, es)
+    return states, es
+
+
+def bench_mjx(task, num_envs: int, steps: int, render: bool, reps: int, start: tuple) -> dict:
+    states, es = start
     loop = _control_loop(task, steps, render)
     t0 = time.perf_counter()
     states, es, outs = loop(states, es)
@@ -77,25 +91,51 @@ def bench_mjx(task, num_envs: int, steps: int, render: bool, reps: int) -> dict:
             "nan": bool(jnp.isnan(states.data.qpos).any())}
 
 
-def bench_mujoco_c(task, num_envs: int, steps: int, threads: int) -> dict:
-    """MuJoCo C on the same scene: ``mujoco.rollout`` over ``threads`` threads, servos holding the reset pose."""
+def mujoco_c_start(task, states, max_distinct: int = 64):
+    """MuJoCo C's copies of the first envs of an MJX batch: (models, initial states, controls).
+
+    Each env gets its own MjModel with its weld pose, its full physics state, and as control its
+    servo setpoints and weld switch held from that state (control spec CTRL | EQ_ACTIVE)."""
+    host = jax.device_get(states)
+    count = min(max_distinct, host.data.qpos.shape[0])
+    kind = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    control_spec = mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_EQ_ACTIVE
+    models, initial, control = [], [], []
+    for i in range(count):
+        model = copy.deepcopy(task.mj_model)
+        row = np.zeros(model.eq_data.shape[1])
+        row[3:6], row[6:10], row[10] = host.info["grasp_pos"][i], host.info["grasp_quat"][i], 1.0
+        model.eq_data[task.weld_id] = row
+        data = mujoco.MjData(model)
+        data.qpos[:], data.qvel[:], data.ctrl[:] = host.data.qpos[i], host.data.qvel[i], host.data.ctrl[i]
+        data.mocap_pos[:], data.mocap_quat[:] = host.data.mocap_pos[i], host.data.mocap_quat[i]
+        data.eq_active[:] = host.data.eq_active[i]
+        mujoco.mj_forward(model, data)
+        state = np.zeros(mujoco.mj_stateSize(model, kind))
+        mujoco.mj_getState(model, data, state, kind)
+        ctrl = np.zeros(mujoco.mj_stateSize(model, control_spec))
+        mujoco.mj_getState(model, data, ctrl, control_spec)
+        models.append(model)
+        initial.append(state)
+        control.append(ctrl)
+    return models, np.stack(initial), np.stack(control), control_spec
+
+
+def bench_mujoco_c(task, num_envs: int, steps: int, threads: int, states) -> dict:
+    """MuJoCo C on the same scene and the same start states as MJX: ``mujoco.rollout`` over ``threads``
+    threads, servos holding the start state's setpoints (at most 64 distinct envs, tiled)."""
     from mujoco import rollout
 
-    model = task.mj_model
-    state = jax.device_get(jax.jit(task.reset)(jax.random.PRNGKey(0)))
-    data = mujoco.MjData(model)
-    data.qpos[:], data.ctrl[:] = state.data.qpos, state.data.ctrl
-    data.mocap_pos[:], data.mocap_quat[:] = state.data.mocap_pos, state.data.mocap_quat
-    mujoco.mj_forward(model, data)
-    kind = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    initial = np.zeros(mujoco.mj_stateSize(model, kind))
-    mujoco.mj_getState(model, data, initial, kind)
-    initial = np.tile(initial, (num_envs, 1))
-    ctrl = np.tile(data.ctrl, (num_envs, steps * SUBSTEPS, 1))
-    datas = [mujoco.MjData(model) for _ in range(threads)]
-    rollout.rollout([model] * num_envs, datas, initial, ctrl)  # warm-up
+    models, initial, control, control_spec = mujoco_c_start(task, states)
+    pick = np.arange(num_envs) % len(models)
+    models = [models[i] for i in pick]
+    initial = initial[pick]
+    control = np.repeat(control[pick][:, None, :], steps * SUBSTEPS, axis=1)
+    datas = [mujoco.MjData(models[0]) for _ in range(threads)]
+    run = lambda: rollout.rollout(models, datas, initial, control, control_spec=control_spec)
+    run()  # warm-up
     t0 = time.perf_counter()
-    rollout.rollout([model] * num_envs, datas, initial, ctrl)
+    run()
     seconds = time.perf_counter() - t0
     physics = num_envs * steps * SUBSTEPS / seconds
     return {"what": f"mujoco C rollout, {threads} threads", "task": task.name, "envs": num_envs,
@@ -128,6 +168,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=10, help="control steps (x50 physics steps) per timed call")
     parser.add_argument("--reps", type=int, default=2)
     parser.add_argument("--render", choices=["both", "on", "off"], default="both")
+    parser.add_argument("--start-step", type=int, default=0,
+                        help="untimed expert control steps before timing (e.g. 90 puts wipe in its contact phase)")
     parser.add_argument("--threads", type=int, default=os.cpu_count(), help="MuJoCo C threads (0 skips it)")
     parser.add_argument("--demos", type=int, default=0, help="also time collecting this many demos with RGB-D")
     parser.add_argument("--demo-steps", type=int, default=None, help="T_max for --demos (default the task's)")
@@ -138,16 +180,18 @@ def main() -> None:
         raise ValueError(f"--envs must be positive integers, got {args.envs!r}")
     renders = {"both": [False, True], "on": [True], "off": [False]}[args.render]
     result = {"jax": jax.__version__, "mujoco": mujoco.__version__, "devices": [str(d) for d in jax.devices()],
-              "host": platform.node(), "cpu_count": os.cpu_count(), "steps": args.steps, "rows": []}
+              "host": platform.node(), "cpu_count": os.cpu_count(), "steps": args.steps,
+              "start_step": args.start_step, "rows": []}
     print(f"{'what':<34} {'task':<13} {'envs':>6} {'compile s':>9} {'control/s':>11} {'physics/s':>12}")
     for name in args.tasks.split(","):
         task = sim.make(name)
         for num_envs in envs:
-            runs = [(f"mjx{' + rgbd' if r else ''}", lambda r=r: bench_mjx(task, num_envs, args.steps, r, args.reps))
-                    for r in renders]
+            start = expert_states(task, num_envs, args.start_step)
+            runs = [(f"mjx{' + rgbd' if r else ''}",
+                     lambda r=r: bench_mjx(task, num_envs, args.steps, r, args.reps, start)) for r in renders]
             if args.threads > 0:
                 runs.append((f"mujoco C rollout, {args.threads} threads",
-                             lambda: bench_mujoco_c(task, num_envs, args.steps, args.threads)))
+                             lambda: bench_mujoco_c(task, num_envs, args.steps, args.threads, start[0])))
             for what, run in runs:
                 row = _guarded(run, what, name, num_envs)
                 if "error" in row:
