@@ -103,9 +103,7 @@ def mujoco_c_start(task, states, max_distinct: int = 64):
     models, initial, control = [], [], []
     for i in range(count):
         model = copy.deepcopy(task.mj_model)
-        row = np.zeros(model.eq_data.shape[1])
-        row[3:6], row[6:10], row[10] = host.info["grasp_pos"][i], host.info["grasp_quat"][i], 1.0
-        model.eq_data[task.weld_id] = row
+        model.eq_data[task.weld_id] = np.asarray(task.weld_eq_row(host.info["grasp_pos"][i], host.info["grasp_quat"][i]))
         data = mujoco.MjData(model)
         data.qpos[:], data.qvel[:], data.ctrl[:] = host.data.qpos[i], host.data.qvel[i], host.data.ctrl[i]
         data.mocap_pos[:], data.mocap_quat[:] = host.data.mocap_pos[i], host.data.mocap_quat[i]

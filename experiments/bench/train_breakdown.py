@@ -218,6 +218,14 @@ def compiled_step_variants(pol, cfg, train_state, batches: list[int], methods: l
             yield future.result()
 
 
+def stepper(holder: dict, compiled, batch):
+    """A no-argument call of one compiled train step on ``holder["state"]`` (donated and replaced)."""
+    def one_step():
+        holder["state"], metrics = compiled(holder["state"], batch)
+        return metrics["loss"]
+    return one_step
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", default="foar", choices=policy.POLICY_NAMES)
@@ -225,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", default="64", help="batch size, or a comma list (one compiled step each; the "
                         "first is the one profiled and broken down)")
     parser.add_argument("--search-methods", nargs="+", choices=kernel_map.SEARCH_METHODS, default=None,
-                        help="kernel-map searchsorted methods to time the whole step with (default: the backend's)")
+                        help="kernel-map search methods to time the whole step with (default: the backend's)")
     parser.add_argument("--compile-workers", type=int, default=2,
                         help="variants compiled at once (each compile also uses several threads itself)")
     parser.add_argument("--no-blocks", action="store_true", help="time only the whole step(s), not each block")
@@ -250,11 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     for (size, method), batch, compiled, compile_s in compiled_step_variants(
             pol, cfg, train_state, batches, methods, args.points, args.compile_workers):
         variants[(size, method)] = (batch, compiled)
-        def one_step(compiled=compiled, batch=batch):
-            holder["state"], metrics = compiled(holder["state"], batch)
-            return metrics["loss"]
-
-        first, step_ms = median_ms(one_step, args.repeats)
+        first, step_ms = median_ms(stepper(holder, compiled, batch), args.repeats)
         row = {"batch": size, "search_method": method, "compile_s": compile_s, "first_call_s": first,
                "ms": step_ms, "samples_per_s": size / step_ms * 1e3, **cost_of(compiled)}
         rows_by_variant.append(row)
@@ -267,10 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     step_cost = {k: first_row[k] for k in ("gflop", "gbytes_accessed")}
     result["train_step"] = {k: first_row[k] for k in ("first_call_s", "ms", "samples_per_s")} | step_cost
     batch, compiled = variants[first_key]
-
-    def one_step():
-        holder["state"], metrics = compiled(holder["state"], batch)
-        return metrics["loss"]
+    one_step = stepper(holder, compiled, batch)
 
     if args.profile:  # before the per-block programs, whose compilation takes longer than the trace
         jax.block_until_ready(one_step())

@@ -45,21 +45,26 @@ def search_method() -> str:
     return SEARCH_METHOD
 
 
+def _take_per_row(keys: jax.Array, rows: jax.Array) -> jax.Array:
+    """(B, N) keys, (B, Q) int32 rows in [0, N) -> (B, Q) ``keys[b, rows[b, q]]`` as one 1-D gather."""
+    num_rows, n = keys.shape
+    row_start = jnp.arange(num_rows, dtype=jnp.int32)[:, None] * n
+    return keys.reshape(-1).at[row_start + rows].get(mode="promise_in_bounds")
+
+
 def count_below(keys: jax.Array, queries: jax.Array) -> jax.Array:
     """(B, N) keys ascending along each row, (B, Q) queries -> (B, Q) int32 number of the row's keys < query.
 
     That is ``searchsorted(keys[b], queries[b], side="left")`` for every row b, computed as a binary search
     by powers of two (log2 N + 1 probes, unrolled) over the rows flattened to one array.
     """
-    num_rows, n = keys.shape
-    flat = keys.reshape(-1)
-    row_start = jnp.arange(num_rows, dtype=jnp.int32)[:, None] * n
+    n = keys.shape[1]
     count = jnp.zeros(queries.shape, jnp.int32)
     step = 1 << (n.bit_length() - 1) if n else 0  # the largest power of two <= n
     while step:  # static: one probe per bit of n
         candidate = count + step
         in_row = candidate <= n
-        probe = flat.at[jnp.where(in_row, row_start + candidate - 1, 0)].get(mode="promise_in_bounds")
+        probe = _take_per_row(keys, jnp.where(in_row, candidate - 1, 0))
         count = jnp.where(in_row & (probe < queries), candidate, count)
         step >>= 1
     return count
@@ -91,8 +96,7 @@ def lookup_rows(input_sites: SparseSites, query_coords: jax.Array, query_valid: 
     query_keys = encode_keys(query_coords, query_valid)
     flat = query_keys.reshape(query_keys.shape[0], -1)
     rows = jnp.minimum(_first_not_below(input_sites.keys, flat), num_in - 1)
-    row_start = jnp.arange(flat.shape[0], dtype=jnp.int32)[:, None] * num_in
-    found = input_sites.keys.reshape(-1).at[row_start + rows].get(mode="promise_in_bounds") == flat
+    found = _take_per_row(input_sites.keys, rows) == flat
     # Invalid queries and padding rows both carry the sentinel key: they must not match each other.
     found = found & (flat != SENTINEL_KEY)
     return jnp.where(found, rows, num_in).reshape(query_keys.shape)

@@ -210,10 +210,15 @@ class Task:
         from foarjax.sim.ft_sensor import sample_ft_bias
         return sample_ft_bias(key, self.cfg.ft)
 
+    def weld_eq_row(self, grasp_pos: jnp.ndarray, grasp_quat: jnp.ndarray) -> jnp.ndarray:
+        """(eq_data width,) the grasp weld's parameters: the tool's origin (3,) and orientation (4,) in the
+        gripper frame, torque scale 1."""
+        row = jnp.zeros(self.mj_model.eq_data.shape[1])
+        return row.at[3:6].set(grasp_pos).at[6:10].set(grasp_quat).at[10].set(1.0)
+
     def _model_with_grasp(self, info: dict):
         """The mjx model with this env's weld pose (body2 origin and orientation in the gripper frame)."""
-        row = jnp.zeros(self.mj_model.eq_data.shape[1])
-        row = row.at[3:6].set(info["grasp_pos"]).at[6:10].set(info["grasp_quat"]).at[10].set(1.0)
+        row = self.weld_eq_row(info["grasp_pos"], info["grasp_quat"])
         return self.mjx_model.replace(eq_data=self.mjx_model.eq_data.at[self.weld_id].set(row))
 
     def step(self, state: State, action: jnp.ndarray) -> State:
