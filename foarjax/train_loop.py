@@ -233,6 +233,17 @@ def restore_train_state(run_dir: str, like: TrainState) -> TrainState:
                       rng=ckpt.rng)
 
 
+def schedule_forecast_note(step: int, steps_per_s: float, seconds_left: float, total_steps: int) -> str | None:
+    """A warning, early in a time-limited run, when the steps that fit the time left (at the measured rate)
+    fall short of the learning-rate schedule's length, so the cosine decay would not happen; else None."""
+    reachable = step + max(int(steps_per_s * seconds_left), 0)
+    if reachable >= 0.9 * total_steps:
+        return None
+    return (f"note: at {steps_per_s:.1f} steps/s about {reachable} steps fit the time limit, but the "
+            f"learning-rate schedule (warm-up + cosine) runs over {total_steps} steps and would barely decay; "
+            f"pass --steps {reachable} (or a longer --time-limit) for a schedule that finishes")
+
+
 def _truncate_metrics(path: str, last_step: int) -> None:
     """Drop metric lines logged after the checkpoint a run resumes from (they will be logged again)."""
     if not os.path.exists(path):
@@ -375,6 +386,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     metrics_file = open(paths.metrics, "a")
     loop_start = time.perf_counter()
     last_log_time, last_log_step, final, stopped_at = loop_start, first_step, {}, None
+    forecast_done = False
     batch_warnings: list[str] = []
     try:
         with tqdm(total=run_cfg.steps, initial=first_step, unit="step", disable=not progress,
@@ -396,6 +408,13 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                     if not last and run_cfg.time_limit_s is not None and now - loop_start > run_cfg.time_limit_s:
                         last, stopped_at = True, step
                     rate = (step - last_log_step) * cfgs.train.batch_size / max(now - last_log_time, 1e-9)
+                    if run_cfg.time_limit_s is not None and not forecast_done and step > first_step + 1:
+                        forecast_done = True
+                        note = schedule_forecast_note(step, (step - first_step - 1) / max(now - steady_start, 1e-9),
+                                                      run_cfg.time_limit_s - (now - loop_start),
+                                                      cfgs.train.total_steps)
+                        if note:
+                            log(note)
                     final = {"step": step, **values, "samples_per_s": rate, "wall_s": now - start_time}
                     metrics_file.write(json.dumps(final) + "\n")
                     metrics_file.flush()

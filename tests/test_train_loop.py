@@ -221,3 +221,13 @@ def test_first_batch_checks_warn_only_on_overflow_or_empty_clouds():
     counts = {"stride1": np.array([10, 700]), "capacity1": np.array([512, 512]),
               "stride2": np.array([5, 9]), "capacity2": np.array([256, 256])}
     assert capacity_overflows(counts) == ["stride 1: up to 700 sites, capacity 512"]
+
+
+def test_schedule_forecast_note_warns_when_the_time_limit_cuts_the_schedule():
+    """27 steps/s with 290 s left reach step 200 + 7830 = 8030 of a 1 000 000-step schedule: warned, with
+    the step count to pass; a schedule that fits (or nearly: within 10 %) gives no note."""
+    note = train_loop.schedule_forecast_note(200, 27.0, 290.0, 1_000_000)
+    assert note is not None and "about 8030 steps fit" in note and "pass --steps 8030" in note
+    assert train_loop.schedule_forecast_note(200, 27.0, 290.0, 8000) is None
+    assert train_loop.schedule_forecast_note(200, 27.0, 290.0, 8900) is None  # 8030 >= 0.9 * 8900
+    assert "about 10 steps fit" in train_loop.schedule_forecast_note(10, 5.0, -3.0, 100)  # time already spent

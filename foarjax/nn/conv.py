@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from foarjax.nn import init_random
 from foarjax.nn.dense import uniform_init
 
 CONV_INITS = ("torch", "he_fan_out")
@@ -35,7 +36,7 @@ def _init_conv(key, kernel_shape: tuple[int, ...], c_in: int, c_out: int, fan_in
     else:
         # kaiming_normal_(mode="fan_out", nonlinearity="relu"), torchvision's ResNet init.
         fan_out = c_out * math.prod(kernel_shape)
-        w = jax.random.normal(key_w, shape, jnp.float32) * math.sqrt(2.0 / fan_out)
+        w = init_random.normal(key_w, shape) * math.sqrt(2.0 / fan_out)
     params = {"w": w}
     if bias:
         params["b"] = uniform_init(key_b, (c_out,), bound)

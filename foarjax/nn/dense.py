@@ -10,12 +10,14 @@ import math
 import jax
 import jax.numpy as jnp
 
+from foarjax.nn import init_random
+
 WEIGHT_INITS = ("torch", "xavier", "normal")
 
 
 def uniform_init(key, shape, bound: float) -> jax.Array:
     """U(-bound, bound) float32 samples of ``shape``."""
-    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+    return init_random.uniform(key, shape, -bound, bound)
 
 
 def init_dense(key, d_in: int, d_out: int, *, bias: bool = True, w_init: str = "torch") -> dict:
@@ -37,7 +39,7 @@ def init_dense(key, d_in: int, d_out: int, *, bias: bool = True, w_init: str = "
     elif w_init == "xavier":
         w = uniform_init(key_w, (d_in, d_out), math.sqrt(6.0 / (d_in + d_out)))
     else:
-        w = jax.random.normal(key_w, (d_in, d_out), jnp.float32) / math.sqrt(d_in)
+        w = init_random.normal(key_w, (d_in, d_out)) / math.sqrt(d_in)
     params = {"w": w}
     if bias:
         params["b"] = uniform_init(key_b, (d_out,), torch_bound)

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from foarjax.checks import check_array
 from foarjax.nn.activations import dropout, relu
 from foarjax.nn.attention import init_multihead_attention, multihead_attention
+from foarjax.nn import init_random
 from foarjax.nn.dense import dense, init_dense
 from foarjax.nn.norm import init_layer_norm, layer_norm
 
@@ -72,7 +73,7 @@ def init_transformer(key, cfg: TransformerConfig) -> dict:
                for i in range(cfg.num_decoder_layers)}
     decoder["norm"] = init_layer_norm(cfg.d_model)
     return {"encoder": encoder, "decoder": decoder,
-            "readout_query": jax.random.normal(keys[-1], (1, cfg.d_model), jnp.float32)}
+            "readout_query": init_random.normal(keys[-1], (1, cfg.d_model))}
 
 
 def _split(key, n: int, active: bool):

@@ -14,6 +14,7 @@ from typing import Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
+from foarjax.nn import init_random
 from foarjax.policy.config import PolicyConfig
 from foarjax.policy.head import action_loss, init_action_head, sample_actions
 from foarjax.policy.validate import validate_batch
@@ -133,11 +134,16 @@ def on_host(fn: Callable, *args):
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
 def _init_jit(policy: Policy, key, cfg: PolicyConfig):
-    # One compiled program instead of hundreds of eagerly dispatched random ops (each a compile), drawn
-    # from an "rbg" key: XLA's RngBitGenerator compiles several times faster than hundreds of inlined
-    # threefry calls on the CPU. Same key -> same params on a given backend.
+    # One compiled program instead of hundreds of eagerly dispatched random ops (each a compile), with
+    # every weight drawn from one buffer (``init_random.pooled``): one random-bit generator instead of
+    # hundreds, each of which XLA compiled separately. The buffer comes from an "rbg" key, whose
+    # RngBitGenerator compiles faster than inlined threefry on the CPU. Same key -> same params.
     init_key = jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
-    key_enc, key_head = jax.random.split(init_key)
+    return init_random.pooled(_init_modules, init_key, policy, cfg)
+
+
+def _init_modules(key, policy: Policy, cfg: PolicyConfig):
+    key_enc, key_head = jax.random.split(key)
     params, state = policy.init_encoder(key_enc, cfg)
     params = {**params, "action_head": init_action_head(key_head, cfg, policy.cond_dim(cfg))}
     return params, state

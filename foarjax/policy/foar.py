@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from foarjax.nn import init_random
 from foarjax.nn.dense import dense, init_dense
 from foarjax.nn.transformer import init_transformer
 from foarjax.policy import blocks
@@ -43,7 +44,7 @@ def init_encoder(key, cfg: PolicyConfig) -> tuple[dict, dict]:
     elif cfg.name == "foar_3dcls":
         params["contact_predictor"] = {"head": init_dense(keys[4], d, 1)}
     if cfg.name != "force_concat":
-        params["fusion"] = {"flat_embed": jax.random.normal(keys[5], (d,), jnp.float32)}
+        params["fusion"] = {"flat_embed": init_random.normal(keys[5], (d,))}
     return params, state
 
 

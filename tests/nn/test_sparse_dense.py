@@ -151,6 +151,7 @@ def test_neighbour_map_same_for_every_search_method(cloud_and_hierarchy, method,
     _, hier, _ = cloud_and_hierarchy
     sites, stride = hier.levels[1], 2
     monkeypatch.setattr(kernel_map, "SEARCH_METHOD", method)
+    monkeypatch.delenv(kernel_map.SEARCH_METHOD_ENV, raising=False)
     assert kernel_map.search_method() == (method or "scan")  # the CPU's choice
     got = np.asarray(jax.jit(lambda s: neighbour_map(s, s, 3, stride))(sites))
     offsets = kernel_map.kernel_offsets(3) * stride
@@ -183,7 +184,22 @@ def test_count_below_equals_numpy_searchsorted_left(n):
 
 def test_unknown_search_method_is_named(monkeypatch):
     monkeypatch.setattr(kernel_map, "SEARCH_METHOD", "binary")
-    with pytest.raises(ValueError, match="unknown kernel-map search method 'binary'"):
+    with pytest.raises(ValueError, match="unknown kernel-map search method 'binary' .from kernel_map.SEARCH_METHOD"):
+        kernel_map.search_method()
+
+
+def test_search_method_from_environment(monkeypatch):
+    """The environment variable picks the method when the module attribute is unset; the attribute wins."""
+    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", None)
+    monkeypatch.setenv(kernel_map.SEARCH_METHOD_ENV, "bisect_flat")
+    assert kernel_map.search_method() == "bisect_flat"
+    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", "sort")
+    assert kernel_map.search_method() == "sort"
+    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", None)
+    monkeypatch.setenv(kernel_map.SEARCH_METHOD_ENV, "")
+    assert kernel_map.search_method() == "scan"  # empty: the backend's choice (CPU)
+    monkeypatch.setenv(kernel_map.SEARCH_METHOD_ENV, "bsearch")
+    with pytest.raises(ValueError, match=f"'bsearch' .from {kernel_map.SEARCH_METHOD_ENV}"):
         kernel_map.search_method()
 
 

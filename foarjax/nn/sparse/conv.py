@@ -10,6 +10,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from foarjax.nn import init_random
+
 
 def init_sparse_conv(key: jax.Array, c_in: int, c_out: int, kernel_volume: int, *, bias: bool = False) -> dict:
     """MinkowskiEngine init: weight and bias uniform(+-1/sqrt(c_in * kernel_volume)).
@@ -18,9 +20,9 @@ def init_sparse_conv(key: jax.Array, c_in: int, c_out: int, kernel_volume: int, 
     """
     bound = 1.0 / (c_in * kernel_volume) ** 0.5
     w_key, b_key = jax.random.split(key)
-    params = {"w": jax.random.uniform(w_key, (kernel_volume, c_in, c_out), jnp.float32, -bound, bound)}
+    params = {"w": init_random.uniform(w_key, (kernel_volume, c_in, c_out), -bound, bound)}
     if bias:
-        params["b"] = jax.random.uniform(b_key, (c_out,), jnp.float32, -bound, bound)
+        params["b"] = init_random.uniform(b_key, (c_out,), -bound, bound)
     return params
 
 

@@ -13,6 +13,7 @@ weight reshapes to a (k, k, k, C_in, C_out) DHWIO kernel with spatial axes (x, y
 from __future__ import annotations
 
 import itertools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -30,19 +31,25 @@ from foarjax.nn.sparse.sites import SENTINEL_KEY, SparseSites, encode_keys
 #   XLA constant-folds into a constant of B x queries x 2 words (113 MB for one FoAR ``small`` level
 #   at batch 64), which slows compilation (seen on the CPU and on one NVIDIA H100).
 # - "bisect_flat" (``count_below``): our binary search, unrolled, over the batch's keys flattened to one
-#   array, so every probe is a plain 1-D gather and nothing is constant-folded. The GPU default; its GPU
-#   speed against the others is not measured yet (experiments/bench/train_breakdown.py --search-methods).
+#   array, so every probe is a plain 1-D gather and nothing is constant-folded. The GPU default: the
+#   FoAR ``small`` train step at batch 64 on one NVIDIA H100 took 24.1 ms with it against 26.8 ms with
+#   "scan", but compiled in 88.6 s against 44.8 s (docs/performance.md). Short runs may prefer "scan".
 SEARCH_METHODS = ("bisect_flat", "scan", "scan_unrolled", "sort", "compare_all")
 SEARCH_METHOD: str | None = None
+SEARCH_METHOD_ENV = "FOARJAX_KERNEL_MAP_SEARCH"  # environment override, read when SEARCH_METHOD is None
 
 
 def search_method() -> str:
-    """The kernel maps' search method: ``SEARCH_METHOD``, or by backend ("scan" on CPU, else "bisect_flat")."""
-    if SEARCH_METHOD is None:
+    """The kernel maps' search method: ``SEARCH_METHOD``, else the environment variable
+    ``FOARJAX_KERNEL_MAP_SEARCH``, else by backend ("scan" on CPU, "bisect_flat" elsewhere). Read at trace
+    time, so it must be set before the first call is compiled."""
+    method = SEARCH_METHOD if SEARCH_METHOD is not None else os.environ.get(SEARCH_METHOD_ENV) or None
+    if method is None:
         return "scan" if jax.default_backend() == "cpu" else "bisect_flat"
-    if SEARCH_METHOD not in SEARCH_METHODS:
-        raise ValueError(f"unknown kernel-map search method {SEARCH_METHOD!r}; expected one of {SEARCH_METHODS}")
-    return SEARCH_METHOD
+    if method not in SEARCH_METHODS:
+        source = "kernel_map.SEARCH_METHOD" if SEARCH_METHOD is not None else SEARCH_METHOD_ENV
+        raise ValueError(f"unknown kernel-map search method {method!r} (from {source}); expected one of {SEARCH_METHODS}")
+    return method
 
 
 def _take_per_row(keys: jax.Array, rows: jax.Array) -> jax.Array:
