@@ -17,7 +17,8 @@ import foarjax  # noqa: F401  (sets the MJX CPU XLA flags before jax is imported
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.data.labels import contact_mask, frame_ft_indices, future_contact_labels
+from foarjax.data.labels import contact_mask, frame_ft_indices, future_contact_labels, static_load
+from foarjax.data.pipeline import PipelineConfig
 from foarjax.sim import make
 from foarjax.sim.rollout import collect_expert_episodes, keys_from_seeds
 from foarjax.sim.scene import CONTROL_DT, FT_PER_CONTROL
@@ -43,6 +44,8 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--force-threshold", type=float, default=8.0)
     parser.add_argument("--torque-threshold", type=float, default=5.0)
+    parser.add_argument("--raw-labels", action="store_true",
+                        help="thresholds on the raw reading (default: tared like training, PipelineConfig.contact_tare)")
     parser.add_argument("--out", default="ft_realism.png")
     args = parser.parse_args()
 
@@ -59,16 +62,23 @@ def main():
     phase = np.asarray(episode["phase"][0, :length])
     frame_time = np.arange(length) * CONTROL_DT
     thresholds = dict(force_threshold=args.force_threshold, torque_threshold=args.torque_threshold)
-    labels = np.asarray(future_contact_labels(jnp.asarray(ft, jnp.float32),
-                                              frame_ft_indices(ft_time, frame_time), **thresholds))
-    exceeds = np.asarray(contact_mask(jnp.asarray(ft), **thresholds))
+    tare = not args.raw_labels and PipelineConfig().contact_tare
+    tare_s = PipelineConfig().contact_tare_s
+    labels = np.asarray(future_contact_labels(jnp.asarray(ft, jnp.float32), frame_ft_indices(ft_time, frame_time),
+                                              subtract_static_load=tare, static_window_s=tare_s, **thresholds))
+    # What the thresholds see: the reading minus the episode's first tare_s mean (bias + gripper weight).
+    judged = ft - np.asarray(static_load(jnp.asarray(ft, jnp.float32), static_window_s=tare_s)) if tare else ft
+    exceeds = np.asarray(contact_mask(jnp.asarray(judged), **thresholds))
     ft_phase = np.repeat(phase, FT_PER_CONTROL)
 
     fig, axes = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
     for i, name in enumerate(("Fx", "Fy", "Fz")):
         axes[0].plot(ft_time, ft[:, i], lw=0.7, label=name)
     axes[0].plot(ft_time, np.linalg.norm(ft[:, :3], axis=1), "k", lw=0.9, label="|F|")
-    axes[0].axhline(args.force_threshold, color="r", ls="--", lw=0.8, label="threshold")
+    if tare:
+        axes[0].plot(ft_time, np.linalg.norm(judged[:, :3], axis=1), color="0.5", ls="--", lw=0.9, label="|F| tared")
+    axes[0].axhline(args.force_threshold, color="r", ls="--", lw=0.8,
+                    label="threshold (on |F| tared)" if tare else "threshold")
     axes[0].set_ylabel("force (N), sensor frame")
     for i, name in enumerate(("Tx", "Ty", "Tz")):
         axes[1].plot(ft_time, ft[:, 3 + i], lw=0.7, label=name)
@@ -90,7 +100,8 @@ def main():
     os.replace(f.name, args.out)
 
     stats = {"seed": args.seed, "length": length, "score": float(episode["score"][0]),
-             "contact_label_fraction": float(labels.mean()), "phases": phase_statistics(ft, ft_phase)}
+             "contact_label_fraction": float(labels.mean()), "labels_tared": bool(tare),
+             "phases": phase_statistics(ft, ft_phase)}
     with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, suffix=".json") as f:
         json.dump(stats, f, indent=2)
     os.replace(f.name, os.path.splitext(args.out)[0] + ".json")

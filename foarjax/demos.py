@@ -239,7 +239,7 @@ def contact_sheet(path: str, rgb, fps: int, max_frames: int = 12) -> None:
 
 def ft_plot(path: str, episode: dict, fps: int, ft_rate: int) -> None:
     """PNG: force (3 axes + |F|), torque (3 axes + |τ|), progress and phase over time, with the
-    future-contact labels (default thresholds and ±2 s window) shaded."""
+    future-contact labels shaded as training computes them (default thresholds, ±2 s window, tared)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -247,10 +247,16 @@ def ft_plot(path: str, episode: dict, fps: int, ft_rate: int) -> None:
     import numpy as np
 
     from foarjax.data import frame_ft_indices, future_contact_labels
+    from foarjax.data.pipeline import PipelineConfig
 
     ft, ft_time = episode["ft"], episode["ft_time"]
     frame_time = np.arange(len(episode["progress"])) / fps
-    labels = np.asarray(future_contact_labels(ft, frame_ft_indices(ft_time, frame_time), ft_rate=float(ft_rate)))
+    cfg = PipelineConfig()
+    labels = np.asarray(future_contact_labels(
+        ft, frame_ft_indices(ft_time, frame_time), force_threshold=cfg.contact_force_threshold,
+        torque_threshold=cfg.contact_torque_threshold, window_past_s=cfg.contact_past_s,
+        window_future_s=cfg.contact_future_s, ft_rate=float(ft_rate), subtract_static_load=cfg.contact_tare,
+        static_window_s=cfg.contact_tare_s))
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     for ax, offset, unit, name in ((axes[0], 0, "N", "F"), (axes[1], 3, "N·m", "τ")):
         for i, axis in enumerate("xyz"):

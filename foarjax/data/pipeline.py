@@ -47,7 +47,9 @@ class PipelineConfig:
     num_points: points kept per cloud (None: every pixel, N = H·W); crop_frame / crop_min / crop_max:
     the workspace box (m) in the world (robot base) or camera frame; depth_scale: m per stored depth unit;
     fps, ft_rate: control and F/T rates (Hz); contact_*: the future-contact label (paper: ±2 s; the
-    authors' code: past 1.99 s, future 3.0 s, torque 8 N·m); augment: see ``AugmentConfig``.
+    authors' code: past 1.99 s, future 3.0 s, torque 8 N·m); contact_tare: label from the reading minus
+    the mean of each episode's first ``contact_tare_s`` (sensor bias + gripper weight, arm at rest), as
+    the evaluation tares its thresholds; False: the raw reading; augment: see ``AugmentConfig``.
     """
 
     image_size: int = 224
@@ -68,6 +70,10 @@ class PipelineConfig:
     contact_torque_threshold: float = 5.0
     contact_past_s: float = 2.0
     contact_future_s: float = 2.0
+    # The simulated sensor is not tared (bias ~ N(0, 2 N) per axis on top of the 5.9 N gripper weight), so
+    # raw thresholds mislabel whole episodes: of two wipe demos, one was "contact" at every step.
+    contact_tare: bool = True
+    contact_tare_s: float = 0.5
     augment: AugmentConfig = AugmentConfig()
 
     def __post_init__(self):
@@ -193,7 +199,8 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
         labels.append(np.asarray(future_contact_labels(
             raw_ft[fs:fe], index, force_threshold=cfg.contact_force_threshold,
             torque_threshold=cfg.contact_torque_threshold, window_past_s=cfg.contact_past_s,
-            window_future_s=cfg.contact_future_s, ft_rate=cfg.ft_rate)))
+            window_future_s=cfg.contact_future_s, ft_rate=cfg.ft_rate,
+            subtract_static_load=cfg.contact_tare, static_window_s=cfg.contact_tare_s)))
     # Every step but each episode's last is a sample (the authors' rule: the last has no future).
     valid = np.concatenate([np.arange(s, e - 1) if e - s > 1 else np.arange(s, e) for s, e in zip(starts, ends)])
     episode_of_step = np.repeat(np.arange(ends.size), ends - starts)

@@ -52,7 +52,7 @@ def _dataset(seed=0):
 
 
 CFG = PipelineConfig(image_size=8, ft_history=12, horizon=6, crop_min=(0.0, -1.0, -0.05), crop_max=(1.0, 1.0, 1.0),
-                     contact_past_s=0.05, contact_future_s=0.05, augment=NO_AUG)
+                     contact_past_s=0.05, contact_future_s=0.05, contact_tare=False, augment=NO_AUG)
 
 
 @pytest.fixture(scope="module")
@@ -126,6 +126,33 @@ def test_contact_labels_aligned_with_ft_samples(plain):
     assert want[3] == 1.0 and want[2] == 0.0
     batch, _ = sampler.gather(jax.random.PRNGKey(0), jnp.asarray([3, 2, 2]))
     np.testing.assert_array_equal(np.asarray(batch["contact"]), [want[3], want[2], want[2]])
+
+
+def test_contact_labels_tared_per_episode_by_default():
+    """An untared sensor whose bias alone exceeds 8 N: raw thresholds call every step "contact"; the
+    default tare (each episode's first 0.1 s mean subtracted) leaves only the real spike. numpy float64."""
+    device, host = _dataset()
+    ft = host["ft"].astype(np.float64) * 0.1
+    ft[:, :3] += [3.0, -4.0, 9.0]            # bias + gripper weight: |F| ~ 10.3 N at rest
+    ft[30, :3] += [0, 0, 20.0]               # the contact spike in episode 0, at its step 3
+    device = dict(device, ft=jnp.asarray(ft, jnp.float32))
+    cfg = dataclasses.replace(CFG, contact_tare=PipelineConfig().contact_tare, contact_tare_s=0.1)
+    assert cfg.contact_tare  # the default
+    tared = np.asarray(make_batch_sampler(device, cfg, fixed_norm_stats()).contact_labels)
+    raw = np.asarray(make_batch_sampler(device, dataclasses.replace(cfg, contact_tare=False),
+                                        fixed_norm_stats()).contact_labels)
+    assert raw.all()
+    want = []
+    for e, length in enumerate(LENGTHS):
+        ft0 = sum(LENGTHS[:e]) * FT_PER_STEP
+        episode = ft[ft0: ft0 + length * FT_PER_STEP]
+        episode = episode - episode[:10].mean(axis=0)
+        over = (np.linalg.norm(episode[:, :3], axis=1) > 8) | (np.linalg.norm(episode[:, 3:], axis=1) > 5)
+        for t in range(length):
+            lo, hi = max(10 * t - 5, 0), min(10 * t + 5, length * FT_PER_STEP - 1)
+            want.append(float(over[lo: hi + 1].any()))
+    np.testing.assert_array_equal(tared, want)
+    assert want == [0, 0, 0, 1, 0, 0, 0, 0]
 
 
 def test_ft_history_rotated_per_sample_and_left_padded(plain):
