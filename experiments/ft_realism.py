@@ -3,7 +3,8 @@ contact spikes, and the future-contact labels derived from it.
 
     python experiments/ft_realism.py --seed 0 --out ft_realism.png    # a CPU: a few minutes (compile)
 
-Writes the figure (and ``<out>.json`` with per-phase statistics of |F| and |tau|).
+Writes the figure (and ``<out>.json`` with per-phase statistics of |F| and |tau|, and the future-contact
+labels of ``--label-episodes`` expert episodes, seeds seed, seed+1, ..., from the raw and the tared reading).
 """
 
 from __future__ import annotations
@@ -39,6 +40,28 @@ def phase_statistics(ft: np.ndarray, ft_phase: np.ndarray) -> dict:
     return stats
 
 
+def label_statistics(episodes: list[tuple[np.ndarray, np.ndarray, np.ndarray]], *, tare_s: float,
+                     thresholds: dict) -> dict:
+    """Raw vs tared future-contact labels over episodes of (ft (T_ft, 6), ft_time (T_ft,), phase (T,)):
+    the labelled fraction of steps, the episodes labelled contact at every step, and the labelled
+    fraction of approach steps more than 2 s (20 steps) before the first contact-work step."""
+    out = {}
+    for name, tare in (("raw", False), ("tared", True)):
+        labelled = steps = all_contact = early_labelled = early_steps = 0
+        for ft, ft_time, phase in episodes:
+            index = frame_ft_indices(ft_time, np.arange(len(phase), dtype=np.float32) * CONTROL_DT)
+            labels = np.asarray(future_contact_labels(jnp.asarray(ft, jnp.float32), index, subtract_static_load=tare,
+                                                      static_window_s=tare_s, **thresholds))
+            labelled, steps, all_contact = labelled + labels.sum(), steps + len(labels), all_contact + labels.all()
+            first_work = int(np.argmax(phase == 1)) if (phase == 1).any() else len(phase)
+            early = np.arange(len(phase)) < first_work - 20
+            early_labelled, early_steps = early_labelled + labels[early].sum(), early_steps + early.sum()
+        out[name] = {"label_fraction": float(labelled / steps), "episodes_all_contact": int(all_contact),
+                     "approach_label_fraction": float(early_labelled / max(early_steps, 1))}
+    out["episodes"] = len(episodes)
+    return out
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=int, default=0)
@@ -46,6 +69,8 @@ def main():
     parser.add_argument("--torque-threshold", type=float, default=5.0)
     parser.add_argument("--raw-labels", action="store_true",
                         help="thresholds on the raw reading (default: tared like training, PipelineConfig.contact_tare)")
+    parser.add_argument("--label-episodes", type=int, default=20,
+                        help="expert episodes (seeds seed, seed+1, ...) for the raw vs tared label statistics")
     parser.add_argument("--out", default="ft_realism.png")
     args = parser.parse_args()
 
@@ -55,8 +80,10 @@ def main():
     import matplotlib.pyplot as plt
 
     task = make("wipe")
-    episode = collect_expert_episodes(task, keys_from_seeds([args.seed]), render=False, seeds=[args.seed])
-    length = int(episode["length"][0])
+    seeds = [args.seed + i for i in range(max(args.label_episodes, 1))]
+    episode = collect_expert_episodes(task, keys_from_seeds(seeds), render=False, seeds=seeds)
+    lengths = [int(n) for n in np.asarray(episode["length"])]
+    length = lengths[0]
     ft = np.asarray(episode["ft"][0, :length * FT_PER_CONTROL], np.float64)
     ft_time = np.asarray(episode["ft_time"][0, :length * FT_PER_CONTROL])
     phase = np.asarray(episode["phase"][0, :length])
@@ -101,7 +128,11 @@ def main():
 
     stats = {"seed": args.seed, "length": length, "score": float(episode["score"][0]),
              "contact_label_fraction": float(labels.mean()), "labels_tared": bool(tare),
-             "phases": phase_statistics(ft, ft_phase)}
+             "phases": phase_statistics(ft, ft_phase),
+             "labels_over_seeds": label_statistics(
+                 [(np.asarray(episode["ft"][i, :n * FT_PER_CONTROL], np.float64),
+                   np.asarray(episode["ft_time"][i, :n * FT_PER_CONTROL]), np.asarray(episode["phase"][i, :n]))
+                  for i, n in enumerate(lengths)], tare_s=tare_s, thresholds=thresholds)}
     with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, suffix=".json") as f:
         json.dump(stats, f, indent=2)
     os.replace(f.name, os.path.splitext(args.out)[0] + ".json")
