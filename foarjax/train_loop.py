@@ -369,6 +369,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     sample_batch, sampler_data = make_sampler_step(
         sampler, mesh, cfgs.train.batch_size, jax.random.fold_in(jax.random.PRNGKey(cfgs.train.seed), DATA_KEY_SALT))
     train_step = parallel.shard_train_step(make_train_step(policy, cfgs.policy, cfgs.train), mesh)
+    phase("tables_s")  # the sampler's per-dataset tables: F/T in the camera frame, labels
 
     if resume and list_checkpoints(paths.checkpoints):
         # Only the shapes of a fresh state are needed to check the checkpoint: nothing is initialized.

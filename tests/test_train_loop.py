@@ -72,7 +72,7 @@ def test_generated_dataset_and_run_artifacts(runs):
     with open(paths.loss_plot, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     # The summary splits the setup into its parts and times the first (compiling) step apart.
-    assert set(full["phases_s"]) == {"dataset_s", "open_s", "upload_s", "init_s", "first_step_s"}
+    assert set(full["phases_s"]) == {"dataset_s", "open_s", "upload_s", "tables_s", "init_s", "first_step_s"}
     assert all(v >= 0 for v in full["phases_s"].values())
     assert sum(v for k, v in full["phases_s"].items() if k != "first_step_s") <= full["setup_s"] + 1e-6
     assert full["steady_samples_per_s"] > 0

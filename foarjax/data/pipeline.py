@@ -188,19 +188,12 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
         raise ValueError(f"episode_ends ({ends.size}) and ft_episode_ends ({ft_ends.size}) must be non-empty "
                          "and of equal length")
     starts, ft_starts = np.concatenate([[0], ends[:-1]]), np.concatenate([[0], ft_ends[:-1]])
-    ft_time = _host(arrays, "ft_time")
-    raw_ft = jnp.asarray(arrays["ft"], jnp.float32)
-    frame_ft, labels = [], []
     for s, e, fs, fe in zip(starts, ends, ft_starts, ft_ends):
         if e <= s or fe <= fs:
             raise ValueError(f"episode at steps [{s}, {e}) has no steps or no F/T samples")
-        index = frame_ft_indices(ft_time[fs:fe], np.arange(e - s, dtype=np.float32) / cfg.fps)
-        frame_ft.append(np.asarray(index) + fs)
-        labels.append(np.asarray(future_contact_labels(
-            raw_ft[fs:fe], index, force_threshold=cfg.contact_force_threshold,
-            torque_threshold=cfg.contact_torque_threshold, window_past_s=cfg.contact_past_s,
-            window_future_s=cfg.contact_future_s, ft_rate=cfg.ft_rate,
-            subtract_static_load=cfg.contact_tare, static_window_s=cfg.contact_tare_s)))
+    frame_ft, labels = _episode_labels(_host(arrays, "ft").astype(np.float32), _host(arrays, "ft_time"),
+                                       starts, ends, ft_starts, ft_ends, cfg)
+    raw_ft = jnp.asarray(arrays["ft"], jnp.float32)
     # Every step but each episode's last is a sample (the authors' rule: the last has no future).
     valid = np.concatenate([np.arange(s, e - 1) if e - s > 1 else np.arange(s, e) for s, e in zip(starts, ends)])
     episode_of_step = np.repeat(np.arange(ends.size), ends - starts)
@@ -225,6 +218,30 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
     sample_jit = jax.jit(functools.partial(_sample, cfg=cfg, norm_stats=norm_stats), static_argnums=2)
     return BatchSampler(sample=functools.partial(sample_jit, data), gather=functools.partial(gather_jit, data),
                         valid_frames=tables["valid_frames"], contact_labels=tables["labels"])
+
+
+def _episode_labels(ft: np.ndarray, ft_time: np.ndarray, starts, ends, ft_starts, ft_ends, cfg: PipelineConfig):
+    """Per episode, the F/T sample of each control step and its future-contact label, all episodes in one
+    jitted, vmapped call over episodes padded to the longest (an eager call per episode compiled every
+    distinct length again: 14.5 s for 20 wipe demos on a 2-core CPU). -> two lists of (T_e,) arrays,
+    sample indices global (into the flat F/T arrays)."""
+    num_episodes, steps, ft_lengths = len(ends), ends - starts, ft_ends - ft_starts
+    ft_pad = np.zeros((num_episodes, int(ft_lengths.max()), 6), np.float32)
+    time_pad = np.full((num_episodes, int(ft_lengths.max())), np.inf, np.float32)  # +inf: never the nearest
+    for e, (fs, fe) in enumerate(zip(ft_starts, ft_ends)):
+        ft_pad[e, :fe - fs], time_pad[e, :fe - fs] = ft[fs:fe], ft_time[fs:fe]
+    frame_time = np.arange(int(steps.max()), dtype=np.float32) / np.float32(cfg.fps)
+
+    def one(ft_e, time_e, length_e):
+        index = frame_ft_indices(time_e, frame_time)
+        return index, future_contact_labels(
+            ft_e, index, force_threshold=cfg.contact_force_threshold, torque_threshold=cfg.contact_torque_threshold,
+            window_past_s=cfg.contact_past_s, window_future_s=cfg.contact_future_s, ft_rate=cfg.ft_rate,
+            subtract_static_load=cfg.contact_tare, static_window_s=cfg.contact_tare_s, ft_length=length_e)
+
+    index, label = jax.device_get(jax.jit(jax.vmap(one))(ft_pad, time_pad, ft_lengths.astype(np.int32)))
+    return ([index[e, :n] + fs for e, (n, fs) in enumerate(zip(steps, ft_starts))],
+            [label[e, :n] for e, n in enumerate(steps)])
 
 
 def _gather(data: dict, key: jax.Array, frame_index: jnp.ndarray, *, cfg: PipelineConfig, norm_stats: dict):
