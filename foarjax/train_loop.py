@@ -21,13 +21,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.atomic_io import save_figure_atomic, write_text_atomic
+from foarjax.atomic_io import write_text_atomic
 from foarjax import parallel
 from foarjax import run_artifacts as artifacts
 from foarjax.checkpoint import list_checkpoints, load_checkpoint, save_checkpoint
 from foarjax.config import apply_overrides, to_dict
 from foarjax.data.pipeline import PipelineConfig
 from foarjax.policy import PolicyConfig, policy_preset
+from foarjax.train_report import (check_empty_clouds, check_sparse_capacity, plot_losses, read_metrics,  # noqa: F401
+                                  schedule_forecast_note, summary_table)
 from foarjax.train_step import TrainConfig, TrainState, init_train_state, init_train_state_on_host, make_train_step
 
 DATA_ROOT = "data"
@@ -233,17 +235,6 @@ def restore_train_state(run_dir: str, like: TrainState) -> TrainState:
                       rng=ckpt.rng)
 
 
-def schedule_forecast_note(step: int, steps_per_s: float, seconds_left: float, total_steps: int) -> str | None:
-    """A warning, early in a time-limited run, when the steps that fit the time left (at the measured rate)
-    fall short of the learning-rate schedule's length, so the cosine decay would not happen; else None."""
-    reachable = step + max(int(steps_per_s * seconds_left), 0)
-    if reachable >= 0.9 * total_steps:
-        return None
-    return (f"note: at {steps_per_s:.1f} steps/s about {reachable} steps fit the time limit, but the "
-            f"learning-rate schedule (warm-up + cosine) runs over {total_steps} steps and would barely decay; "
-            f"pass --steps {reachable} (or a longer --time-limit) for a schedule that finishes")
-
-
 def _truncate_metrics(path: str, last_step: int) -> None:
     """Drop metric lines logged after the checkpoint a run resumes from (they will be logged again)."""
     if not os.path.exists(path):
@@ -251,72 +242,6 @@ def _truncate_metrics(path: str, last_step: int) -> None:
     with open(path) as f:
         lines = [line for line in f if line.strip() and json.loads(line)["step"] <= last_step]
     write_text_atomic(path, "".join(lines))
-
-
-def read_metrics(path: str) -> list[dict]:
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
-
-
-def plot_losses(metrics_path: str, out_path: str) -> None:
-    """PNG of loss, action loss and BCE (log scale) and the learning rate over steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = read_metrics(metrics_path)
-    steps = [r["step"] for r in rows]
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for key in ("loss", "action_loss", "bce"):
-        if rows and key in rows[0] and any(r[key] > 0 for r in rows):
-            ax.plot(steps, [r[key] for r in rows], label=key)
-    ax.set_yscale("log")
-    ax.set_xlabel("step")
-    ax.set_ylabel("loss")
-    ax.legend(loc="upper left")
-    if rows and "lr" in rows[0]:
-        twin = ax.twinx()
-        twin.plot(steps, [r["lr"] for r in rows], "k:", lw=1, label="lr")
-        twin.set_ylabel("learning rate")
-    fig.tight_layout()
-    save_figure_atomic(fig, out_path)
-
-
-def check_sparse_capacity(policy_cfg: PolicyConfig, batch: dict, log=print) -> list[str]:
-    """Occupied sites of the batch's clouds at every sparse-encoder level against the static capacities.
-    Logs and returns one warning line per overflowing level (it is thinned: the encoder sees a sparser
-    scene than the capacity was meant for); [] when everything fits or the policy reads no point cloud."""
-    from foarjax.nn.sparse import capacity_overflows, sparse_site_counts
-    from foarjax.policy.validate import required_obs_keys
-
-    if "cloud_xyz" not in required_obs_keys(policy_cfg):
-        return []
-    encoder = policy_cfg.point_encoder
-    counts = jax.jit(lambda xyz, mask: sparse_site_counts(encoder, xyz, mask))(batch["cloud_xyz"], batch["cloud_mask"])
-    lines = capacity_overflows(jax.device_get(counts))
-    for line in lines:
-        log(f"WARNING: sparse encoder capacity overflow, {line}: the level is thinned to fit, so the policy "
-            "sees a sparser scene; crop the cloud tighter (pipeline.crop_min/crop_max) or raise "
-            "policy.point_encoder.capacity")
-    return lines
-
-
-def check_empty_clouds(policy_cfg: PolicyConfig, batch: dict, log=print) -> list[str]:
-    """One warning line if some of the batch's clouds have no point left after cropping (the policy then sees
-    only padding; usually the workspace box does not match the camera or the scene), else []."""
-    from foarjax.policy.validate import required_obs_keys
-
-    if "cloud_mask" not in required_obs_keys(policy_cfg):
-        return []
-    points = np.asarray(jax.device_get(jnp.sum(batch["cloud_mask"], axis=1)))
-    if not np.any(points == 0):
-        return []
-    line = (f"{int(np.sum(points == 0))} of {points.size} clouds are empty after cropping (mean "
-            f"{points.mean():.0f} points per cloud)")
-    log(f"WARNING: {line}; check pipeline.crop_min/crop_max (world frame by default: the tabletop workspace "
-        "of docs/decisions/data_pipeline.md) against your camera and scene")
-    return [line]
 
 
 def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=print) -> dict:
@@ -446,29 +371,3 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
             "batch_warnings": batch_warnings,
             "setup_s": setup_s, "total_s": time.perf_counter() - start_time, "devices": mesh.devices.size,
             "device": str(jax.devices()[0].device_kind), "dataset": dataset_path}
-
-
-def summary_table(summary: dict) -> str:
-    final = summary["final"]
-    steps = f"{summary['first_step']} -> {summary['steps']}"
-    if summary.get("planned_steps", summary["steps"]) != summary["steps"]:
-        steps += f" (of {summary['planned_steps']}: time limit"
-        if "schedule_done" in summary:
-            steps += f"; lr schedule {100 * summary['schedule_done']:.0f} % done"
-        steps += ")"
-    rows = [("run", summary["run_dir"]), ("steps", steps),
-            ("final loss", f"{final.get('loss', float('nan')):.4f}"),
-            ("samples/s", f"{final.get('samples_per_s', float('nan')):.1f} (last log window)"),
-            ("setup (s)", f"{summary['setup_s']:.1f}"), ("total (s)", f"{summary['total_s']:.1f}"),
-            ("devices", f"{summary['devices']} x {summary['device']}"), ("dataset", summary["dataset"])]
-    phases = summary.get("phases_s") or {}
-    if phases:
-        rows.insert(5, ("setup parts (s)", ", ".join(f"{k[:-2]} {v:.1f}" for k, v in phases.items()
-                                                     if k != "first_step_s")))
-    if "first_step_s" in phases:
-        rows.insert(6, ("first step (s)", f"{phases['first_step_s']:.1f} (compilation included)"))
-    if summary.get("steady_samples_per_s"):
-        rows.insert(4, ("steady samples/s", f"{summary['steady_samples_per_s']:.1f} (after the first step)"))
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
-
