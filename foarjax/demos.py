@@ -246,17 +246,13 @@ def ft_plot(path: str, episode: dict, fps: int, ft_rate: int) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from foarjax.data import frame_ft_indices, future_contact_labels
-    from foarjax.data.pipeline import PipelineConfig
+    from foarjax.data import frame_ft_indices
+    from foarjax.data.pipeline import PipelineConfig, contact_labels
 
     ft, ft_time = episode["ft"], episode["ft_time"]
     frame_time = np.arange(len(episode["progress"])) / fps
-    cfg = PipelineConfig()
-    labels = np.asarray(future_contact_labels(
-        ft, frame_ft_indices(ft_time, frame_time), force_threshold=cfg.contact_force_threshold,
-        torque_threshold=cfg.contact_torque_threshold, window_past_s=cfg.contact_past_s,
-        window_future_s=cfg.contact_future_s, ft_rate=float(ft_rate), subtract_static_load=cfg.contact_tare,
-        static_window_s=cfg.contact_tare_s))
+    labels = np.asarray(contact_labels(PipelineConfig(ft_rate=float(ft_rate)), ft,
+                                       frame_ft_indices(ft_time, frame_time)))
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     for ax, offset, unit, name in ((axes[0], 0, "N", "F"), (axes[1], 3, "N·m", "τ")):
         for i, axis in enumerate("xyz"):

@@ -220,6 +220,15 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
                         valid_frames=tables["valid_frames"], contact_labels=tables["labels"])
 
 
+def contact_labels(cfg: PipelineConfig, ft, frame_ft_index, ft_length=None) -> jnp.ndarray:
+    """(T,) bool future-contact labels of one episode's raw F/T (T_ft, 6) by ``cfg``'s rule (thresholds,
+    window, tare): what training learns and what the demo previews plot."""
+    return future_contact_labels(
+        ft, frame_ft_index, force_threshold=cfg.contact_force_threshold, torque_threshold=cfg.contact_torque_threshold,
+        window_past_s=cfg.contact_past_s, window_future_s=cfg.contact_future_s, ft_rate=cfg.ft_rate,
+        subtract_static_load=cfg.contact_tare, static_window_s=cfg.contact_tare_s, ft_length=ft_length)
+
+
 def _episode_labels(ft: np.ndarray, ft_time: np.ndarray, starts, ends, ft_starts, ft_ends, cfg: PipelineConfig):
     """Per episode, the F/T sample of each control step and its future-contact label, all episodes in one
     jitted, vmapped call over episodes padded to the longest (an eager call per episode compiled every
@@ -234,10 +243,7 @@ def _episode_labels(ft: np.ndarray, ft_time: np.ndarray, starts, ends, ft_starts
 
     def one(ft_e, time_e, length_e):
         index = frame_ft_indices(time_e, frame_time)
-        return index, future_contact_labels(
-            ft_e, index, force_threshold=cfg.contact_force_threshold, torque_threshold=cfg.contact_torque_threshold,
-            window_past_s=cfg.contact_past_s, window_future_s=cfg.contact_future_s, ft_rate=cfg.ft_rate,
-            subtract_static_load=cfg.contact_tare, static_window_s=cfg.contact_tare_s, ft_length=length_e)
+        return index, contact_labels(cfg, ft_e, index, ft_length=length_e)
 
     index, label = jax.device_get(jax.jit(jax.vmap(one))(ft_pad, time_pad, ft_lengths.astype(np.int32)))
     return ([index[e, :n] + fs for e, (n, fs) in enumerate(zip(steps, ft_starts))],
