@@ -10,6 +10,7 @@ labels of ``--label-episodes`` expert episodes, seeds seed, seed+1, ..., from th
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import tempfile
@@ -18,8 +19,8 @@ import foarjax  # noqa: F401  (sets the MJX CPU XLA flags before jax is imported
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.data.labels import contact_mask, frame_ft_indices, future_contact_labels, static_load
-from foarjax.data.pipeline import PipelineConfig
+from foarjax.data.labels import contact_mask, frame_ft_indices, static_load
+from foarjax.data.pipeline import PipelineConfig, contact_labels
 from foarjax.sim import make
 from foarjax.sim.rollout import collect_expert_episodes, keys_from_seeds
 from foarjax.sim.scene import CONTROL_DT, FT_PER_CONTROL
@@ -40,6 +41,13 @@ def phase_statistics(ft: np.ndarray, ft_phase: np.ndarray) -> dict:
     return stats
 
 
+def _label_config(thresholds: dict, tare: bool, tare_s: float) -> PipelineConfig:
+    """The training label rule (``pipeline.contact_labels``) with these thresholds and tare."""
+    return dataclasses.replace(PipelineConfig(), contact_force_threshold=thresholds["force_threshold"],
+                               contact_torque_threshold=thresholds["torque_threshold"], contact_tare=tare,
+                               contact_tare_s=tare_s)
+
+
 def label_statistics(episodes: list[tuple[np.ndarray, np.ndarray, np.ndarray]], *, tare_s: float,
                      thresholds: dict) -> dict:
     """Raw vs tared future-contact labels over episodes of (ft (T_ft, 6), ft_time (T_ft,), phase (T,)):
@@ -47,11 +55,11 @@ def label_statistics(episodes: list[tuple[np.ndarray, np.ndarray, np.ndarray]], 
     fraction of approach steps more than 2 s (20 steps) before the first contact-work step."""
     out = {}
     for name, tare in (("raw", False), ("tared", True)):
+        cfg = _label_config(thresholds, tare, tare_s)
         labelled = steps = all_contact = early_labelled = early_steps = 0
         for ft, ft_time, phase in episodes:
             index = frame_ft_indices(ft_time, np.arange(len(phase), dtype=np.float32) * CONTROL_DT)
-            labels = np.asarray(future_contact_labels(jnp.asarray(ft, jnp.float32), index, subtract_static_load=tare,
-                                                      static_window_s=tare_s, **thresholds))
+            labels = np.asarray(contact_labels(cfg, jnp.asarray(ft, jnp.float32), index))
             labelled, steps, all_contact = labelled + labels.sum(), steps + len(labels), all_contact + labels.all()
             first_work = int(np.argmax(phase == 1)) if (phase == 1).any() else len(phase)
             early = np.arange(len(phase)) < first_work - 20
@@ -91,8 +99,8 @@ def main():
     thresholds = dict(force_threshold=args.force_threshold, torque_threshold=args.torque_threshold)
     tare = not args.raw_labels and PipelineConfig().contact_tare
     tare_s = PipelineConfig().contact_tare_s
-    labels = np.asarray(future_contact_labels(jnp.asarray(ft, jnp.float32), frame_ft_indices(ft_time, frame_time),
-                                              subtract_static_load=tare, static_window_s=tare_s, **thresholds))
+    labels = np.asarray(contact_labels(_label_config(thresholds, tare, tare_s), jnp.asarray(ft, jnp.float32),
+                                       frame_ft_indices(ft_time, frame_time)))
     # What the thresholds see: the reading minus the episode's first tare_s mean (bias + gripper weight).
     judged = ft - np.asarray(static_load(jnp.asarray(ft, jnp.float32), static_window_s=tare_s)) if tare else ft
     exceeds = np.asarray(contact_mask(jnp.asarray(judged), **thresholds))

@@ -188,9 +188,10 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
         raise ValueError(f"episode_ends ({ends.size}) and ft_episode_ends ({ft_ends.size}) must be non-empty "
                          "and of equal length")
     starts, ft_starts = np.concatenate([[0], ends[:-1]]), np.concatenate([[0], ft_ends[:-1]])
-    for s, e, fs, fe in zip(starts, ends, ft_starts, ft_ends):
-        if e <= s or fe <= fs:
-            raise ValueError(f"episode at steps [{s}, {e}) has no steps or no F/T samples")
+    empty = np.flatnonzero((ends <= starts) | (ft_ends <= ft_starts))
+    if empty.size:
+        e = empty[0]
+        raise ValueError(f"episode at steps [{starts[e]}, {ends[e]}) has no steps or no F/T samples")
     frame_ft, labels = _episode_labels(_host(arrays, "ft").astype(np.float32), _host(arrays, "ft_time"),
                                        starts, ends, ft_starts, ft_ends, cfg)
     raw_ft = jnp.asarray(arrays["ft"], jnp.float32)
