@@ -63,9 +63,11 @@ def warmup_cosine(step, base_lr: float, warmup_steps: int, total_steps: int) -> 
     Same factor as diffusers' ``get_cosine_schedule_with_warmup(num_cycles=0.5)``; float32 scalar.
     """
     step = jnp.asarray(step, jnp.float32)
-    warm = step / max(1, warmup_steps)
+    # warmup_steps / total_steps may be traced (a schedule fitted after compilation, foarjax.train_fit).
+    warmup_steps, total_steps = jnp.asarray(warmup_steps, jnp.float32), jnp.asarray(total_steps, jnp.float32)
+    warm = step / jnp.maximum(1.0, warmup_steps)
     # Clamped so that steps past ``total_steps`` stay at 0 (diffusers' cosine would rise again).
-    progress = jnp.clip((step - warmup_steps) / max(1, total_steps - warmup_steps), 0.0, 1.0)
+    progress = jnp.clip((step - warmup_steps) / jnp.maximum(1.0, total_steps - warmup_steps), 0.0, 1.0)
     cosine = 0.5 * (1.0 + jnp.cos(jnp.pi * progress))
     return base_lr * jnp.where(step < warmup_steps, warm, cosine)
 

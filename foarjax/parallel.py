@@ -71,8 +71,9 @@ def host_local_batch_to_global(local_batch: Any, mesh: Mesh) -> Any:
     return multihost_utils.host_local_array_to_global_array(local_batch, mesh, PartitionSpec(DATA_AXIS))
 
 
-def shard_train_step(train_step, mesh: Mesh, *, donate_state: bool = True):
-    """jit ``train_step(state, batch) -> (state, metrics)`` with a replicated state and a sharded batch."""
+def shard_train_step(train_step, mesh: Mesh, *, donate_state: bool = True, replicated_args: int = 0):
+    """jit ``train_step(state, batch, *extra) -> (state, metrics)`` with a replicated state, a sharded batch
+    and ``replicated_args`` further replicated arguments (e.g. the step's schedule array)."""
     rep, shard = replicated(mesh), batch_sharded(mesh)
-    return jax.jit(train_step, in_shardings=(rep, shard), out_shardings=(rep, rep),
+    return jax.jit(train_step, in_shardings=(rep, shard) + (rep,) * replicated_args, out_shardings=(rep, rep),
                    donate_argnums=(0,) if donate_state else ())

@@ -2,6 +2,7 @@
 
     python -m foarjax.train --task peel                                  # small CPU default, minutes
     python -m foarjax.train --task wipe --policy rise --steps 2000 --train.lr=1e-4
+    python -m foarjax.train --task wipe --steps auto --time-limit 3600   # schedule fitted to one hour
     python -m foarjax.train --out runs/wipe-rise --resume                # continue from the newest checkpoint
     python -m foarjax.train --policy foar --preset paper --dry-run       # parameter counts, no data
 
@@ -46,7 +47,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--policy", default=None, help="foar (default), rise, force_token, force_concat, "
                                                          "foar_3dcls, foar_mlp, foar_detect or dp")
     parser.add_argument("--preset", default=None, help="network sizes: paper, small (default), tiny")
-    parser.add_argument("--steps", type=int, default=None, help="training steps (default 150)")
+    parser.add_argument("--steps", type=_steps_value, default=None,
+                        help="training steps (default 150), or 'auto' with --time-limit: the schedule's length "
+                             "fitted to the time limit at the measured step rate")
     parser.add_argument("--data", default=None, help="dataset folder (default data/<task>; generated if absent)")
     parser.add_argument("--num-demos", type=int, default=None, help="episodes to generate if absent (default 8)")
     parser.add_argument("--out", default=None, help="run folder (default runs/<task>-<policy>-<preset>-<time>)")
@@ -71,6 +74,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+AUTO_STEPS_CAP = 10**7  # the upper bound of a fitted schedule (``--steps auto``)
+
+
+def _steps_value(text: str):
+    """``--steps``: a positive int, or 'auto'."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of steps or 'auto', got {text!r}") from None
+
+
 def train_loop_defaults():
     """The default ``RunConfig`` (imported lazily: the training loop pulls in the data pipeline)."""
     from foarjax.train_loop import RunConfig
@@ -84,6 +100,8 @@ def run_changes(args: argparse.Namespace) -> dict:
              "data_dir": args.data, "num_demos": args.num_demos, "out_dir": args.out,
              "ckpt_every": args.ckpt_every, "log_every": args.log_every, "seed": args.seed,
              "time_limit_s": args.time_limit}
+    if args.steps == "auto":
+        flags.update(steps=AUTO_STEPS_CAP, fit_steps=True)
     return {k: v for k, v in flags.items() if v is not None}
 
 

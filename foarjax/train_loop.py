@@ -30,7 +30,9 @@ from foarjax.data.pipeline import PipelineConfig
 from foarjax.policy import PolicyConfig, policy_preset
 from foarjax.train_report import (check_empty_clouds, check_sparse_capacity, plot_losses, read_metrics,  # noqa: F401
                                   schedule_forecast_note, summary_table)
-from foarjax.train_step import TrainConfig, TrainState, init_train_state, init_train_state_on_host, make_train_step
+from foarjax.train_fit import fitted_configs, fitted_steps, measure_step_rate
+from foarjax.train_step import (TrainConfig, TrainState, init_train_state, init_train_state_on_host, make_train_step,
+                                schedule_array)
 
 DATA_ROOT = "data"
 DATA_KEY_SALT = 0x5EED  # the batch sampler's key stream is independent of the model's
@@ -47,7 +49,9 @@ class RunConfig:
     there first, at ``demo_camera`` (W, H) resolution (None: the task's) and capped at ``demo_max_steps``
     control steps (None: the task's). out_dir: the run folder (default ``runs/<task>-<policy>-<time>``).
     time_limit_s: wall-clock budget of the training loop (setup excluded); when a metric line finds it
-    spent, the run checkpoints and stops early (``--resume`` continues it to ``steps``).
+    spent, the run checkpoints and stops early (``--resume`` continues it to ``steps``). fit_steps: with
+    a time limit, measure the step rate after the first step and shorten the schedule to the steps that
+    fit (at most ``steps``; ``foarjax.train_fit``, the CLI's ``--steps auto``).
 
     The defaults are the CPU-sized run of ``python -m foarjax.train --task peel``: 8 generated demos and
     150 steps of the small preset at batch 8 (about 1.5-2 s per step on a 2-core CPU).
@@ -67,6 +71,7 @@ class RunConfig:
     demo_max_steps: int | None = None
     out_dir: str | None = None
     time_limit_s: float | None = None
+    fit_steps: bool = False
 
     def __post_init__(self):
         for name in ("steps", "ckpt_every", "keep_last", "log_every", "num_demos"):
@@ -74,6 +79,8 @@ class RunConfig:
                 raise ValueError(f"run.{name} must be >= 1, got {getattr(self, name)}")
         if self.time_limit_s is not None and not self.time_limit_s > 0:
             raise ValueError(f"run.time_limit_s must be > 0 seconds, got {self.time_limit_s}")
+        if self.fit_steps and self.time_limit_s is None:
+            raise ValueError("run.fit_steps (--steps auto) fits the schedule to a time limit: pass --time-limit")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,6 +242,17 @@ def restore_train_state(run_dir: str, like: TrainState) -> TrainState:
                       rng=ckpt.rng)
 
 
+def _fit_schedule(cfgs: RunConfigs, step: int, train_step, state, sample_batch, sampler_data, schedule, *,
+                  deadline: float) -> tuple[RunConfigs, dict]:
+    """``cfgs`` with the schedule fitted to the time left until ``deadline`` (``time.perf_counter``) after
+    measuring the rate on a copy of ``state`` (the trial steps' time is spent too)."""
+    rate, timed = measure_step_rate(train_step, state, sample_batch, sampler_data, schedule)
+    seconds_left = deadline - time.perf_counter()
+    steps = fitted_steps(step, rate, seconds_left, cfgs.run.steps)
+    return fitted_configs(cfgs, steps), {"steps_per_s": rate, "timed_steps": timed, "steps": steps,
+                                         "seconds_left": seconds_left}
+
+
 def _truncate_metrics(path: str, last_step: int) -> None:
     """Drop metric lines logged after the checkpoint a run resumes from (they will be logged again)."""
     if not os.path.exists(path):
@@ -265,6 +283,9 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                                  "resume without changing it (or start a new run)")
     elif os.path.exists(paths.config):
         raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+    if resume and cfgs.run.fit_steps:
+        raise ValueError("--steps auto fits the schedule when a run starts; --resume continues a run to the "
+                         f"steps saved in {paths.config}: leave --steps out (or pass a number)")
 
     mesh = parallel.make_data_mesh()
     parallel.check_batch_divisible(cfgs.train.batch_size, mesh)
@@ -293,7 +314,9 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     sampler = make_batch_sampler(device_data, cfgs.pipeline, norm_stats)
     sample_batch, sampler_data = make_sampler_step(
         sampler, mesh, cfgs.train.batch_size, jax.random.fold_in(jax.random.PRNGKey(cfgs.train.seed), DATA_KEY_SALT))
-    train_step = parallel.shard_train_step(make_train_step(policy, cfgs.policy, cfgs.train), mesh)
+    # The schedule's length is an argument, so that fitting it (train_fit) needs no second compilation.
+    train_step = parallel.shard_train_step(make_train_step(policy, cfgs.policy, cfgs.train), mesh, replicated_args=1)
+    schedule = parallel.put_replicated(schedule_array(cfgs.train), mesh)
     phase("tables_s")  # the sampler's per-dataset tables: F/T in the camera frame, labels
 
     if resume and list_checkpoints(paths.checkpoints):
@@ -312,19 +335,33 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     metrics_file = open(paths.metrics, "a")
     loop_start = time.perf_counter()
     last_log_time, last_log_step, final, stopped_at = loop_start, first_step, {}, None
-    forecast_done = False
+    forecast_done = run_cfg.fit_steps
     batch_warnings: list[str] = []
+    fit = None
     try:
         with tqdm(total=run_cfg.steps, initial=first_step, unit="step", disable=not progress,
                   desc=f"train {run_cfg.policy} on {run_cfg.task}") as bar:
-            for step in range(first_step + 1, run_cfg.steps + 1):
+            step = first_step
+            while step < run_cfg.steps:
+                step += 1
                 batch = sample_batch(sampler_data, state.step)
-                state, metrics = train_step(state, batch)
+                state, metrics = train_step(state, batch, schedule)
                 if step == first_step + 1:  # one wait, so the summary can tell compilation from training
                     jax.block_until_ready(state.step)
                     phase("first_step_s")
                     batch_warnings = (check_empty_clouds(cfgs.policy, batch, log)
                                       + check_sparse_capacity(cfgs.policy, batch, log))
+                    if run_cfg.fit_steps and step < run_cfg.steps:
+                        cfgs, fit = _fit_schedule(cfgs, step, train_step, state, sample_batch, sampler_data,
+                                                  schedule, deadline=loop_start + run_cfg.time_limit_s)
+                        run_cfg, schedule = cfgs.run, parallel.put_replicated(schedule_array(cfgs.train), mesh)
+                        config = run_config_dict(cfgs, norm_stats=norm_stats, dataset=dataset,
+                                                 dataset_path=dataset_path)
+                        artifacts.write_run_config(run_dir, config)
+                        bar.total = run_cfg.steps
+                        log(f"fitted the schedule to the time limit: {fit['steps_per_s']:.1f} steps/s over "
+                            f"{fit['timed_steps']} trial steps -> {run_cfg.steps} steps (warm-up "
+                            f"{cfgs.train.warmup_steps}); --steps {run_cfg.steps} repeats this run")
                     steady_start = time.perf_counter()
                 bar.update(1)
                 last = step == run_cfg.steps
@@ -366,7 +403,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     if last_step > first_step + 1:
         steady = (last_step - first_step - 1) * cfgs.train.batch_size / (loop_end - steady_start)
     return {"run_dir": run_dir, "steps": last_step, "planned_steps": run_cfg.steps, "first_step": first_step,
-            "schedule_done": last_step / cfgs.train.total_steps,
+            "schedule_done": last_step / cfgs.train.total_steps, "fit": fit,
             "final": final, "phases_s": phases, "steady_samples_per_s": steady,
             "batch_warnings": batch_warnings,
             "setup_s": setup_s, "total_s": time.perf_counter() - start_time, "devices": mesh.devices.size,

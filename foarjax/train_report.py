@@ -109,6 +109,10 @@ def summary_table(summary: dict) -> str:
                                                      if k != "first_step_s")))
     if "first_step_s" in phases:
         rows.insert(6, ("first step (s)", f"{phases['first_step_s']:.1f} (compilation included)"))
+    if summary.get("fit"):
+        fit = summary["fit"]
+        rows.insert(2, ("fitted schedule", f"{fit['steps']} steps for {fit['seconds_left']:.0f} s at "
+                                           f"{fit['steps_per_s']:.1f} steps/s"))
     if summary.get("steady_samples_per_s"):
         rows.insert(4, ("steady samples/s", f"{summary['steady_samples_per_s']:.1f} (after the first step)"))
     width = max(len(k) for k, _ in rows)

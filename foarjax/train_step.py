@@ -82,21 +82,25 @@ def make_train_step(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainCo
     """-> ``train_step(state, batch) -> (state, metrics)``; pure, to be wrapped in ``jax.jit``.
 
     metrics: the policy's (loss, action_loss, bce, contact_prob_mean) plus lr and grad_norm (before
-    clipping), float32 scalars.
+    clipping), float32 scalars. ``train_step(state, batch, schedule)`` with ``schedule`` an int32 (2,)
+    array [warm-up steps, total steps] (``schedule_array``) takes the schedule's length as data instead
+    of ``train_cfg``'s constants, so it can change without a recompilation (``foarjax.train_fit``).
     """
     def loss_fn(params, model_state, batch, key):
         return policy.loss(params, model_state, policy_cfg, batch, key, train=True)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
-    def train_step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+    def train_step(state: TrainState, batch: dict, schedule: jax.Array | None = None) -> tuple[TrainState, dict]:
         rng, key = jax.random.split(state.rng)
         (_, (model_state, metrics)), grads = grad_fn(state.params, state.model_state, batch, key)
         if train_cfg.clip_grad_norm is not None:
             grads, grad_norm = optim.clip_by_global_norm(grads, train_cfg.clip_grad_norm)
         else:
             grad_norm = optim.global_norm(grads)
-        lr = optim.warmup_cosine(state.step, train_cfg.lr, train_cfg.warmup_steps, train_cfg.total_steps)
+        warmup, total = ((train_cfg.warmup_steps, train_cfg.total_steps) if schedule is None
+                         else (schedule[0], schedule[1]))
+        lr = optim.warmup_cosine(state.step, train_cfg.lr, warmup, total)
         with jax.named_scope("optimizer"):  # names the update in device profiles
             params, opt_state = optim.adamw_update(grads, state.opt_state, state.params, lr, b1=train_cfg.beta1,
                                                    b2=train_cfg.beta2, eps=train_cfg.eps,
@@ -112,3 +116,8 @@ def make_train_step(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainCo
         return new_state, {**metrics, "lr": lr, "grad_norm": grad_norm}
 
     return train_step
+
+
+def schedule_array(train_cfg: TrainConfig) -> jax.Array:
+    """int32 (2,) [warmup_steps, total_steps]: the schedule argument of ``make_train_step``'s step."""
+    return jnp.asarray([train_cfg.warmup_steps, train_cfg.total_steps], jnp.int32)

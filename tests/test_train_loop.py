@@ -19,8 +19,9 @@ STEPS = 4
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """A full run of STEPS steps, one stopped by its time budget, and one of STEPS/2 steps resumed to STEPS,
-    all on one generated dataset (in this process: the session's compilation cache serves the later runs)."""
+    """A full run of STEPS steps, one stopped by its time budget, one of STEPS/2 steps resumed to STEPS, and
+    one whose schedule is fitted to its time limit, all on one generated dataset (in this process: the
+    session's compilation cache serves the later runs)."""
     tmp = tmp_path_factory.mktemp("train")
     quiet = dict(progress=False, log=lambda *_: None)
 
@@ -41,6 +42,23 @@ def runs(tmp_path_factory):
     # Resuming takes the saved configs; only the number of steps is extended.
     resumed = train_loop.train(train_loop.resume_configs(str(tmp / "runs" / "split"), {"steps": STEPS}),
                                resume=True, **quiet)
+    # A fitted schedule, the rate stubbed so that the fit is known: 0.95 * 0.00175 steps/s * (2000 s - the
+    # first step's time) leaves 3 more steps for any first step under 195 s, so the run is fitted to STEPS.
+    real_measure, timed_steps = train_loop.measure_step_rate, []
+
+    def stub_rate(*args, **kwargs):
+        timed_steps.append(real_measure(*args, min_steps=2, min_seconds=0.0, max_steps=2)[1])
+        return 0.00175, 2
+
+    train_loop.measure_step_rate = stub_rate
+    try:
+        fit_cfg = dataclasses.replace(run_cfg("fitted", 10**7), time_limit_s=2000.0, fit_steps=True)
+        fit_log = []
+        fitted = train_loop.train(train_loop.resolve_configs(fit_cfg), progress=False, log=fit_log.append)
+    finally:
+        train_loop.measure_step_rate = real_measure
+    fitted.update(log_lines=fit_log, trial_steps=timed_steps)
+    timed["fitted"] = fitted
     return tmp, full, resumed, timed
 
 
@@ -78,8 +96,8 @@ def test_generated_dataset_and_run_artifacts(runs):
     assert full["steady_samples_per_s"] > 0
     table = train_loop.summary_table(full)
     assert "steady samples/s" in table and "first step (s)" in table and "upload" in table
-    # LATEST names the most recently started run (the resumed one).
-    assert artifacts.latest_run(str(tmp / "runs")) == os.path.abspath(runs[2]["run_dir"])
+    # LATEST names the most recently started run (the fitted one).
+    assert artifacts.latest_run(str(tmp / "runs")) == os.path.abspath(runs[3]["fitted"]["run_dir"])
 
 
 def test_resume_is_bit_exact(runs):
@@ -110,6 +128,47 @@ def test_time_limit_stops_early_with_a_checkpoint(runs):
     assert len(note) == 1 and "25 % done" in note[0] and "pass --steps" in note[0]
     with pytest.raises(ValueError, match="time_limit_s"):
         train_loop.RunConfig(time_limit_s=0.0)
+
+
+def test_fitted_schedule_is_the_run_of_the_steps_it_chose(runs):
+    """The fitted run measured its rate on a copy of the state (2 trial steps), chose STEPS steps and a
+    warm-up of 1, wrote them to config.json, and equals the fixed STEPS-step run bit for bit: the trial
+    steps left the state untouched, and the first step does not depend on the schedule."""
+    _, full, _, timed = runs
+    fitted = timed["fitted"]
+    assert fitted["trial_steps"] == [2] and fitted["fit"]["steps"] == STEPS and fitted["steps"] == STEPS
+    assert fitted["schedule_done"] == 1.0
+    config = artifacts.read_run_config(fitted["run_dir"])
+    assert config["run"]["steps"] == STEPS and config["run"]["fit_steps"] is False
+    assert config["train"]["total_steps"] == STEPS and config["train"]["warmup_steps"] == 1
+    assert config["train"] == artifacts.read_run_config(full["run_dir"])["train"]
+    assert any(f"--steps {STEPS} repeats this run" in line for line in fitted["log_lines"])
+    assert "fitted schedule" in train_loop.summary_table(fitted)
+    a = load_checkpoint(artifacts.run_paths(full["run_dir"]).checkpoints)
+    b = load_checkpoint(artifacts.run_paths(fitted["run_dir"]).checkpoints)
+    assert a.step == b.step == STEPS
+    for x, y in zip(jax.tree_util.tree_leaves((a.params, a.opt_state, a.rng)),
+                    jax.tree_util.tree_leaves((b.params, b.opt_state, b.rng))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    rows_a = train_loop.read_metrics(artifacts.run_paths(full["run_dir"]).metrics)
+    rows_b = train_loop.read_metrics(artifacts.run_paths(fitted["run_dir"]).metrics)
+    assert [(r["loss"], r["lr"]) for r in rows_a] == [(r["loss"], r["lr"]) for r in rows_b]
+    # Fitting needs a time limit, and it happens when a run starts, not on resume.
+    with pytest.raises(ValueError, match="pass --time-limit"):
+        train_loop.RunConfig(fit_steps=True)
+    with pytest.raises(ValueError, match="--steps auto fits the schedule when a run starts"):
+        train_loop.train(train_loop.resume_configs(fitted["run_dir"], {"fit_steps": True, "time_limit_s": 9.0}),
+                         resume=True, progress=False, log=lambda *_: None)
+
+
+def test_fitted_steps_arithmetic():
+    from foarjax.train_fit import fitted_steps
+
+    assert fitted_steps(1, 20.0, 100.0, 10**7) == 1 + int(0.95 * 20.0 * 100.0)
+    assert fitted_steps(1, 20.0, 100.0, 500) == 500  # capped by --steps
+    assert fitted_steps(7, 20.0, -5.0, 500) == 7  # no time left: the steps already done
+    with pytest.raises(ValueError, match="rate must be positive"):
+        fitted_steps(1, 0.0, 100.0, 500)
 
 
 def test_trained_policy_loads_the_final_weights(runs):
@@ -169,6 +228,11 @@ def test_corrupt_checkpoint_is_a_clear_error(runs, tmp_path):
 def test_cli_parses_flags_and_overrides(capsys):
     from foarjax import train
 
+    auto = train.run_changes(train.parse_args(["--steps", "auto", "--time-limit", "60"]))
+    assert auto == {"steps": train.AUTO_STEPS_CAP, "fit_steps": True, "time_limit_s": 60.0}
+    with pytest.raises(SystemExit):
+        train.parse_args(["--steps", "lots"])
+    assert "a number of steps or 'auto'" in capsys.readouterr().err
     args = train.parse_args(["--task", "chop", "--preset", "tiny", "--steps", "7", "--train.lr=1e-4",
                              "--policy.alpha=10"])
     assert train.run_changes(args) == {"task": "chop", "preset": "tiny", "steps": 7}
