@@ -128,7 +128,7 @@ def stream_batches(rollout, seeds, batch: int, writer, *, progress: bool = True,
     else:
         compiled = jax.jit(rollout).lower(keys[:batch]).compile()
     compile_s = time.perf_counter() - start
-    successes, scores, metrics, run_s, lane_steps = [], [], {}, 0.0, 0
+    successes, scores, metrics, run_s, write_s, lane_steps = [], [], {}, 0.0, 0.0, 0
     with tqdm(total=num, unit="demo", disable=not progress, desc=desc) as bar:
         for first in range(0, num, batch):
             batch_keys = keys[first:first + batch]
@@ -140,7 +140,9 @@ def stream_batches(rollout, seeds, batch: int, writer, *, progress: bool = True,
             run_s += time.perf_counter() - t0
             episodes = {k: np.asarray(v)[:real] for k, v in episodes.items()}
             episodes["seed"] = seeds[first:first + real]
+            t0 = time.perf_counter()
             writer.add_episodes(episodes)
+            write_s += time.perf_counter() - t0
             successes.append(episodes["success"])
             scores.append(episodes["score"])
             for name, value in episodes.items():
@@ -148,7 +150,7 @@ def stream_batches(rollout, seeds, batch: int, writer, *, progress: bool = True,
                     metrics.setdefault(name[len("metric_"):], []).append(value)
             lane_steps += batch * episodes["ee_pos"].shape[1]
             bar.update(real)
-    return {"compile_s": compile_s, "run_s": run_s, "success": np.concatenate(successes),
+    return {"compile_s": compile_s, "run_s": run_s, "write_s": write_s, "success": np.concatenate(successes),
             "score": np.concatenate(scores), "lane_steps": lane_steps,
             "metrics": {k: float(np.mean(np.concatenate(v))) for k, v in metrics.items()}}
 
@@ -162,6 +164,7 @@ def generate(args) -> dict:
     from foarjax.sim.rollout import make_collector
     from foarjax.sim.scene import SUBSTEPS
 
+    start = time.perf_counter()
     task = build_task(args)
     generator_config = {
         "command": "python -m foarjax.demos", "task": args.task, "num": args.num, "seed": args.seed,
@@ -173,9 +176,13 @@ def generate(args) -> dict:
                        overwrite=args.overwrite) as writer:
         steps = min(args.max_steps or task.cfg.episode_steps, task.cfg.episode_steps)
         rollout = make_collector(task, render=not args.no_render, steps=steps, steps_per_call=args.steps_per_call)
+        setup_s = time.perf_counter() - start
         run = stream_batches(rollout, episode_seeds(args.seed, args.num), args.batch, writer,
                              progress=not args.quiet, desc=f"{args.task} demos")
+        close_start = time.perf_counter()
+    close_s = time.perf_counter() - close_start  # checksums, meta.json, the atomic move into place
     meta = validate_dataset(args.out, expected_task=args.task)
+    validate_s = time.perf_counter() - close_start - close_s
     return {
         "task": args.task, "episodes": args.num, "expert_asr": float(run["success"].mean()),
         "mean_score": float(run["score"].mean()), "std_score": float(run["score"].std()),
@@ -184,6 +191,9 @@ def generate(args) -> dict:
         "compile_s": run["compile_s"], "run_s": run["run_s"], "out": os.path.abspath(args.out),
         "dataset_mb": _folder_bytes(args.out) / 2**20, "device": str(jax.devices()[0].device_kind),
         "task_metrics_mean": run["metrics"],
+        # where the command's time went (s); import/start-up of the interpreter is not included
+        "parts_s": {"setup": setup_s, "compile": run["compile_s"], "rollout": run["run_s"],
+                    "write": run["write_s"] + close_s, "validate": validate_s},
     }
 
 
@@ -209,7 +219,10 @@ def format_summary(summary: dict) -> str:
         ("demos/s", f"{summary['demos_per_s']:.2f}"),
         ("physics steps/s", f"{summary['physics_steps_per_s']:,.0f}"),
         *((f"mean {k}", f"{v:.3f}") for k, v in sorted(summary.get("task_metrics_mean", {}).items())),
-        ("compile (s)", f"{summary['compile_s']:.1f}"), ("device", summary["device"]),
+        ("compile (s)", f"{summary['compile_s']:.1f}"),
+        *((("time parts (s)", ", ".join(f"{k} {v:.1f}" for k, v in summary["parts_s"].items())),)
+          if "parts_s" in summary else ()),
+        ("device", summary["device"]),
         ("dataset", f"{summary['out']} ({summary['dataset_mb']:.1f} MB)"),
     ]
     width = max(len(k) for k, _ in rows)
@@ -337,9 +350,13 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     _xla_env.add_cpu_xla_flags()
     _xla_env.enable_compilation_cache()
+    start = time.perf_counter()
     summary = generate(args)
     if not args.no_preview:
+        preview_start = time.perf_counter()
         summary["preview"] = write_previews(args.out)
+        summary["parts_s"]["preview"] = time.perf_counter() - preview_start
+    summary["parts_s"]["total"] = time.perf_counter() - start
     print(format_summary(summary))
     for name, path in summary.get("preview", {}).items():
         print(f"{'preview ' + name:<15}  {path}")

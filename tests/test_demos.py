@@ -1,5 +1,6 @@
 """The demos CLI: argument errors, previews of a synthetic dataset, and a tiny end-to-end MJX run."""
 
+import json
 import os
 import sys
 
@@ -134,6 +135,12 @@ def test_tiny_end_to_end_run_is_valid_and_bit_identical(tmp_path, capsys, monkey
     assert demos.main(argv + ["--out", str(tmp_path / "a")]) == 0
     table = capsys.readouterr().out
     assert "expert ASR" in table and "physics steps/s" in table and "compile (s)" in table
+    line = next(l for l in table.splitlines() if l.startswith("time parts (s)"))
+    assert line.split()[3] == "setup" and ", preview " in line and ", total " in line
+    parts = json.loads((tmp_path / "a" / "demos_summary.json").read_text())["parts_s"]
+    assert list(parts) == ["setup", "compile", "rollout", "write", "validate", "preview", "total"]
+    # the parts are disjoint spans of the command: together they fit in its total
+    assert all(v >= 0 for v in parts.values()) and sum(parts.values()) - parts["total"] <= parts["total"]
     assert demos.main(argv + ["--out", str(tmp_path / "b"), "--no-preview", "--steps-per-call", "2"]) == 0
     meta_a = validate_dataset(tmp_path / "a", expected_task="wipe")
     meta_b = validate_dataset(tmp_path / "b", expected_task="wipe")
