@@ -126,7 +126,7 @@ class TrainedPolicy(NamedTuple):
     ``build_observation``); task: task name; task_overrides: config fields of the dataset's task that
     differ from the task's defaults (e.g. ``camera``), ready for ``foarjax.sim.make(task, **overrides)``;
     step: training steps taken; checkpoint: path of the loaded checkpoint folder; config: the full run
-    config dict.
+    config dict; weights: which copy ``params`` is, "ema" or "params" (an export keeps its source's).
     """
 
     policy: Any
@@ -140,6 +140,7 @@ class TrainedPolicy(NamedTuple):
     step: int
     checkpoint: str
     config: dict
+    weights: str = "params"
 
 
 def resolve_checkpoint_dir(path: str) -> str:
@@ -256,8 +257,10 @@ def load_trained_policy(path: str, *, expected_policy: str | None = None) -> Tra
     except CheckpointError as err:
         raise ValueError(f"cannot load the trained policy from {ckpt_dir}: {err}") from None
     extra = ckpt.extra if isinstance(ckpt.extra, dict) else {}
-    params = ckpt.params if extra.get("ema_params") is None else extra["ema_params"]
+    weights = "params" if extra.get("ema_params") is None else "ema"
+    params = ckpt.params if weights == "params" else extra["ema_params"]
+    weights = (config.get("export") or {}).get("weights", weights)  # an export names its source's copy
     return TrainedPolicy(policy=policy, policy_cfg=policy_cfg, params=params, model_state=ckpt.state,
                          norm_stats=norm_stats, pipeline_cfg=pipeline_cfg, task=task,
                          task_overrides=task_overrides(task, config["task"].get("config")), step=ckpt.step,
-                         checkpoint=ckpt.path, config=config)
+                         checkpoint=ckpt.path, config=config, weights=weights)

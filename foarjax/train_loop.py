@@ -123,6 +123,9 @@ def resume_configs(run_dir: str, run_changes: dict | None = None,
                    overrides: list[str] | tuple[str, ...] = ()) -> RunConfigs:
     """The configs saved in ``run_dir``, with ``run_changes`` (e.g. more ``steps``) and ``overrides`` applied."""
     saved = artifacts.read_run_config(run_dir)
+    if "export" in saved:
+        raise ValueError(f"--resume: {run_dir} is an exported policy (inference weights, no optimizer state); "
+                         f"resume the run it came from: {artifacts.run_folder_of(saved['export']['source'])}")
     run_cfg = dataclasses.replace(artifacts.config_from_json(RunConfig, saved["run"]), out_dir=run_dir,
                                   **(run_changes or {}))
     for name in ("task", "policy", "preset"):

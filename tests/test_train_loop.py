@@ -295,3 +295,47 @@ def test_schedule_forecast_note_warns_when_the_time_limit_cuts_the_schedule():
     assert train_loop.schedule_forecast_note(200, 27.0, 290.0, 8000) is None
     assert train_loop.schedule_forecast_note(200, 27.0, 290.0, 8900) is None  # 8030 >= 0.9 * 8900
     assert "about 10 steps fit" in train_loop.schedule_forecast_note(10, 5.0, -3.0, 100)  # time already spent
+
+
+def test_export_holds_the_inference_weights_and_loads_like_the_run(runs, tmp_path, capsys):
+    """An export loads to the same policy, weights, statistics and configs as its run, in a smaller folder;
+    a run with an EMA exports the EMA; an export cannot be resumed or overwritten."""
+    from foarjax import export
+    from foarjax.checkpoint import save_checkpoint
+
+    _, full, *_ = runs
+    assert export.main(["--ckpt", full["run_dir"], "--out", str(tmp_path / "plain")]) == 0
+    assert f"exported step {STEPS} (params weights)" in capsys.readouterr().out
+    source, out = (artifacts.load_trained_policy(p) for p in (full["run_dir"], str(tmp_path / "plain")))
+    assert (out.step, out.weights, out.task, out.task_overrides) == (STEPS, "params", source.task,
+                                                                     source.task_overrides)
+    assert (out.policy_cfg, out.pipeline_cfg, out.norm_stats) == (source.policy_cfg, source.pipeline_cfg,
+                                                                  source.norm_stats)
+    for x, y in zip(jax.tree_util.tree_leaves((source.params, source.model_state)),
+                    jax.tree_util.tree_leaves((out.params, out.model_state))):
+        assert x.dtype == y.dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert out.config["export"] == {"source": source.checkpoint, "step": STEPS, "weights": "params"}
+    sizes = export.export_policy(full["run_dir"], str(tmp_path / "again"))
+    assert sizes["bytes"] < 0.5 * sizes["source_bytes"]  # one copy of the weights instead of three
+
+    # A run that kept an EMA exports the EMA (here: the final checkpoint rewritten with a stand-in EMA).
+    ckpt = load_checkpoint(artifacts.run_paths(full["run_dir"]).checkpoints)
+    ema = jax.tree_util.tree_map(lambda a: np.asarray(a) * 0.5, ckpt.params)
+    config = artifacts.read_run_config(full["run_dir"])
+    with_ema = tmp_path / "with_ema"
+    save_checkpoint(str(with_ema / "checkpoints"), params=ckpt.params, state=ckpt.state, opt_state=ckpt.opt_state,
+                    step=ckpt.step, rng=ckpt.rng, config=config, extra={"ema_params": ema})
+    artifacts.write_run_config(str(with_ema), config)
+    export.export_policy(str(with_ema), str(tmp_path / "ema"))
+    loaded = artifacts.load_trained_policy(str(tmp_path / "ema"))
+    assert loaded.weights == "ema"
+    for x, y in zip(jax.tree_util.tree_leaves(ema), jax.tree_util.tree_leaves(loaded.params)):
+        np.testing.assert_array_equal(x, np.asarray(y))
+
+    with pytest.raises(ValueError, match="already holds a run or an export"):
+        export.export_policy(full["run_dir"], str(tmp_path / "plain"))
+    with pytest.raises(ValueError, match="exported policy .* resume the run it came from"):
+        train_loop.resume_configs(str(tmp_path / "plain"), {"steps": 2 * STEPS})
+    assert export.main(["--ckpt", str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
+    assert "does not exist" in capsys.readouterr().err

@@ -1,0 +1,67 @@
+"""``python -m foarjax.export``: a trained policy's inference weights as a small run folder of their own.
+
+    python -m foarjax.export --ckpt runs/wipe-foar --out policies/wipe-foar
+    python -m foarjax.rollout --ckpt policies/wipe-foar --episodes 200
+
+A training checkpoint holds the parameters, their EMA and AdamW's two moments: four copies of the weights.
+The export holds the one copy evaluation uses (the EMA where the run kept one, else the parameters) and
+the BatchNorm statistics, float32 and unchanged, with the run's config (policy, pipeline, normalization
+statistics, task), so ``rollout`` and ``openloop`` take it like the run itself and give the same
+numbers. config.json's ``export`` section names the source checkpoint. An export cannot be resumed:
+it has no optimizer state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+EXPORT_SECTION = "export"
+
+
+def export_policy(source: str, out_dir: str) -> dict:
+    """Write the inference weights of ``source`` (a run folder or ``ckpt_<step>`` folder) to ``out_dir``
+    as a run folder with one checkpoint; returns {"path", "step", "weights", "bytes", "source_bytes"}."""
+    import jax
+
+    from foarjax import run_artifacts as artifacts
+    from foarjax.checkpoint import save_checkpoint
+
+    if os.path.exists(os.path.join(out_dir, artifacts.CONFIG_FILE)):
+        raise ValueError(f"{out_dir} already holds a run or an export; choose another --out")
+    trained = artifacts.load_trained_policy(source)
+    config = dict(trained.config, **{EXPORT_SECTION: {"source": os.path.abspath(trained.checkpoint),
+                                                      "step": int(trained.step), "weights": trained.weights}})
+    path = save_checkpoint(artifacts.run_paths(out_dir).checkpoints, params=trained.params,
+                           state=trained.model_state, opt_state={}, step=trained.step,
+                           rng=jax.random.PRNGKey(0), config=config, keep=1)
+    artifacts.write_run_config(out_dir, config)
+    return {"path": path, "step": int(trained.step), "weights": trained.weights, "bytes": _folder_bytes(path),
+            "source_bytes": _folder_bytes(trained.checkpoint)}
+
+
+def _folder_bytes(path: str) -> int:
+    return sum(os.path.getsize(os.path.join(root, f)) for root, _, files in os.walk(path) for f in files)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m foarjax.export", description=__doc__.split("\n")[0].strip("`: "))
+    parser.add_argument("--ckpt", default=None, help="run folder or ckpt_<step> folder (default: runs/LATEST)")
+    parser.add_argument("--out", required=True, help="folder for the export (must not hold a run)")
+    args = parser.parse_args(argv)
+    from foarjax import _xla_env, run_artifacts
+
+    _xla_env.add_cpu_xla_flags()
+    try:
+        report = export_policy(args.ckpt or run_artifacts.latest_run(), args.out)
+    except ValueError as err:
+        print(f"foarjax.export: {err}", file=sys.stderr)
+        return 2
+    print(f"exported step {report['step']} ({report['weights']} weights) to {report['path']}: "
+          f"{report['bytes'] / 2**20:.1f} MB (the training checkpoint: {report['source_bytes'] / 2**20:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
