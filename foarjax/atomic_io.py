@@ -1,6 +1,7 @@
 """Atomic file output: write under a temporary name in the target folder, then one ``os.replace``.
 
-A crash or interrupt therefore never leaves a half-written file under the final name.
+A crash or interrupt therefore never leaves a half-written file under the final name. Also
+``folder_bytes``, the size of what was written.
 """
 
 from __future__ import annotations
@@ -61,3 +62,8 @@ def save_figure_atomic(fig, path: str, *, dpi: int = 110) -> str:
     finally:
         plt.close(fig)
     return path
+
+
+def folder_bytes(path: str) -> int:
+    """Total size (bytes) of the files under ``path``."""
+    return sum(os.path.getsize(os.path.join(root, f)) for root, _, files in os.walk(path) for f in files)

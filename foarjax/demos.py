@@ -19,7 +19,7 @@ import os
 import sys
 import time
 
-from foarjax.atomic_io import save_figure_atomic
+from foarjax.atomic_io import folder_bytes, save_figure_atomic
 from foarjax import _xla_env
 
 TASKS = ("wipe", "wipe_general", "peel", "chop")
@@ -189,7 +189,7 @@ def generate(args) -> dict:
         "steps": meta["num_steps"], "demos_per_s": args.num / run["run_s"],
         "physics_steps_per_s": run["lane_steps"] * SUBSTEPS / run["run_s"],
         "compile_s": run["compile_s"], "run_s": run["run_s"], "out": os.path.abspath(args.out),
-        "dataset_mb": _folder_bytes(args.out) / 2**20, "device": str(jax.devices()[0].device_kind),
+        "dataset_mb": folder_bytes(args.out) / 2**20, "device": str(jax.devices()[0].device_kind),
         "task_metrics_mean": run["metrics"],
         # where the command's time went (s); import/start-up of the interpreter is not included
         "parts_s": {"setup": setup_s, "compile": run["compile_s"], "rollout": run["run_s"],
@@ -204,10 +204,6 @@ def _versions() -> dict:
     from foarjax import __version__
 
     return {"foarjax": __version__, "jax": jax.__version__, "mujoco": mujoco.__version__}
-
-
-def _folder_bytes(path: str) -> int:
-    return sum(os.path.getsize(os.path.join(root, f)) for root, _, files in os.walk(path) for f in files)
 
 
 def format_summary(summary: dict) -> str:

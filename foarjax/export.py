@@ -26,6 +26,7 @@ def export_policy(source: str, out_dir: str) -> dict:
     import jax
 
     from foarjax import run_artifacts as artifacts
+    from foarjax.atomic_io import folder_bytes
     from foarjax.checkpoint import save_checkpoint
 
     if os.path.exists(os.path.join(out_dir, artifacts.CONFIG_FILE)):
@@ -37,12 +38,8 @@ def export_policy(source: str, out_dir: str) -> dict:
                            state=trained.model_state, opt_state={}, step=trained.step,
                            rng=jax.random.PRNGKey(0), config=config, keep=1)
     artifacts.write_run_config(out_dir, config)
-    return {"path": path, "step": int(trained.step), "weights": trained.weights, "bytes": _folder_bytes(path),
-            "source_bytes": _folder_bytes(trained.checkpoint)}
-
-
-def _folder_bytes(path: str) -> int:
-    return sum(os.path.getsize(os.path.join(root, f)) for root, _, files in os.walk(path) for f in files)
+    return {"path": path, "step": int(trained.step), "weights": trained.weights, "bytes": folder_bytes(path),
+            "source_bytes": folder_bytes(trained.checkpoint)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -62,6 +62,15 @@ def runs(tmp_path_factory):
     return tmp, full, resumed, timed
 
 
+def _assert_trees_equal(a, b):
+    """Same number of leaves, each with the same dtype and bit-identical values."""
+    leaves_a, leaves_b = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(leaves_a) == len(leaves_b)
+    for x, y in zip(leaves_a, leaves_b):
+        assert np.asarray(x).dtype == np.asarray(y).dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def _train(tmp, name, steps):
     cfgs = train_loop.resolve_configs(
         train_loop.RunConfig(task=TASK, policy=POLICY, preset="tiny", steps=steps, data_dir=str(tmp / "data"),
@@ -106,9 +115,7 @@ def test_resume_is_bit_exact(runs):
     a = load_checkpoint(artifacts.run_paths(full["run_dir"]).checkpoints)
     b = load_checkpoint(artifacts.run_paths(resumed["run_dir"]).checkpoints)
     assert a.step == b.step == STEPS
-    for x, y in zip(jax.tree_util.tree_leaves((a.params, a.state, a.opt_state)),
-                    jax.tree_util.tree_leaves((b.params, b.state, b.opt_state))):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _assert_trees_equal((a.params, a.state, a.opt_state), (b.params, b.state, b.opt_state))
     np.testing.assert_array_equal(np.asarray(a.rng), np.asarray(b.rng))  # raw uint32 PRNGKey data
     rows_a = train_loop.read_metrics(artifacts.run_paths(full["run_dir"]).metrics)
     rows_b = train_loop.read_metrics(artifacts.run_paths(resumed["run_dir"]).metrics)
@@ -147,9 +154,7 @@ def test_fitted_schedule_is_the_run_of_the_steps_it_chose(runs):
     a = load_checkpoint(artifacts.run_paths(full["run_dir"]).checkpoints)
     b = load_checkpoint(artifacts.run_paths(fitted["run_dir"]).checkpoints)
     assert a.step == b.step == STEPS
-    for x, y in zip(jax.tree_util.tree_leaves((a.params, a.opt_state, a.rng)),
-                    jax.tree_util.tree_leaves((b.params, b.opt_state, b.rng))):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _assert_trees_equal((a.params, a.opt_state, a.rng), (b.params, b.opt_state, b.rng))
     rows_a = train_loop.read_metrics(artifacts.run_paths(full["run_dir"]).metrics)
     rows_b = train_loop.read_metrics(artifacts.run_paths(fitted["run_dir"]).metrics)
     assert [(r["loss"], r["lr"]) for r in rows_a] == [(r["loss"], r["lr"]) for r in rows_b]
@@ -178,8 +183,7 @@ def test_trained_policy_loads_the_final_weights(runs):
     assert trained.step == STEPS and trained.task == TASK and trained.policy.name == POLICY
     assert trained.policy_cfg.name == POLICY and trained.pipeline_cfg.image_size == trained.policy_cfg.image_size
     assert set(trained.task_overrides) == {"camera"} and trained.task_overrides["camera"].width == 16
-    for x, y in zip(jax.tree_util.tree_leaves(trained.params), jax.tree_util.tree_leaves(ckpt.params)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _assert_trees_equal(trained.params, ckpt.params)
     # The same checkpoint through its own folder.
     assert artifacts.load_trained_policy(ckpt.path).checkpoint == ckpt.path
 
@@ -311,10 +315,7 @@ def test_export_holds_the_inference_weights_and_loads_like_the_run(runs, tmp_pat
                                                                      source.task_overrides)
     assert (out.policy_cfg, out.pipeline_cfg, out.norm_stats) == (source.policy_cfg, source.pipeline_cfg,
                                                                   source.norm_stats)
-    for x, y in zip(jax.tree_util.tree_leaves((source.params, source.model_state)),
-                    jax.tree_util.tree_leaves((out.params, out.model_state))):
-        assert x.dtype == y.dtype
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _assert_trees_equal((source.params, source.model_state), (out.params, out.model_state))
     assert out.config["export"] == {"source": source.checkpoint, "step": STEPS, "weights": "params"}
     sizes = export.export_policy(full["run_dir"], str(tmp_path / "again"))
     assert sizes["bytes"] < 0.5 * sizes["source_bytes"]  # one copy of the weights instead of three
@@ -330,8 +331,7 @@ def test_export_holds_the_inference_weights_and_loads_like_the_run(runs, tmp_pat
     export.export_policy(str(with_ema), str(tmp_path / "ema"))
     loaded = artifacts.load_trained_policy(str(tmp_path / "ema"))
     assert loaded.weights == "ema"
-    for x, y in zip(jax.tree_util.tree_leaves(ema), jax.tree_util.tree_leaves(loaded.params)):
-        np.testing.assert_array_equal(x, np.asarray(y))
+    _assert_trees_equal(ema, loaded.params)
 
     with pytest.raises(ValueError, match="already holds a run or an export"):
         export.export_policy(full["run_dir"], str(tmp_path / "plain"))
