@@ -252,6 +252,10 @@ def _fit_schedule(cfgs: RunConfigs, step: int, train_step, state, sample_batch, 
     rate, timed = measure_step_rate(train_step, state, sample_batch, sampler_data, schedule)
     seconds_left = deadline - time.perf_counter()
     steps = fitted_steps(step, rate, seconds_left, cfgs.run.steps)
+    if jax.process_count() > 1:  # every host must run the same schedule: process 0's fit holds
+        from jax.experimental import multihost_utils
+
+        steps = int(multihost_utils.broadcast_one_to_all(np.int32(steps)))
     return fitted_configs(cfgs, steps), {"steps_per_s": rate, "timed_steps": timed, "steps": steps,
                                          "seconds_left": seconds_left}
 
