@@ -8,7 +8,9 @@ For ``--frames`` dataset steps spread evenly over the demonstrations (each episo
 as in training) it builds the observation exactly as training does, without augmentation. It samples
 one chunk per step (20 DDIM steps, seeded) and compares it with the demonstrated chunk in the camera
 frame:
-  - position error (mm): of the first action and averaged over the chunk;
+  - position error (mm): of the first action and averaged over the chunk; and the first action's signed
+    height error in the world frame (mm, predicted minus demonstrated: negative = too low), whose mean is
+    the policy's vertical bias (a grasp or a press that comes down too low shows here);
   - rotation error (deg): the angle between the predicted and demonstrated orientations, averaged;
   - gripper-width error (mm), averaged;
   - for policies with a learned contact predictor: φ against the future-contact label (accuracy at
@@ -30,12 +32,13 @@ import numpy as np
 from foarjax import _xla_env
 
 TRAIN_FIELDS = ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat", "intrinsics", "cam_to_world")
-ERROR_NAMES = ("pos_first_mm", "pos_mean_mm", "rot_mean_deg", "width_mean_mm")
+ERROR_NAMES = ("pos_first_mm", "pos_mean_mm", "rot_mean_deg", "width_mean_mm", "height_first_mm")
 
 
-def chunk_errors(pred, true) -> dict:
+def chunk_errors(pred, true, up=None) -> dict:
     """Errors of predicted chunks (B, T_a, 10) against demonstrated ones, both camera frame, m and 6-D
-    rotation: {"pos_first_mm", "pos_mean_mm", "rot_mean_deg", "width_mean_mm"}, each (B,) float32."""
+    rotation: {"pos_first_mm", "pos_mean_mm", "rot_mean_deg", "width_mean_mm"}, each (B,) float32; with
+    ``up`` (B, 3), the world's up axis in the camera frame, also "height_first_mm" (signed)."""
     import jax.numpy as jnp
 
     from foarjax.geometry import rotation_6d_to_matrix
@@ -45,8 +48,11 @@ def chunk_errors(pred, true) -> dict:
     cos = (jnp.trace(relative, axis1=-2, axis2=-1) - 1.0) / 2.0
     angle = jnp.degrees(jnp.arccos(jnp.clip(cos, -1.0, 1.0)))
     width = jnp.abs(pred[..., 9] - true[..., 9]) * 1e3
-    return {"pos_first_mm": pos[:, 0], "pos_mean_mm": pos.mean(axis=1), "rot_mean_deg": angle.mean(axis=1),
-            "width_mean_mm": width.mean(axis=1)}
+    out = {"pos_first_mm": pos[:, 0], "pos_mean_mm": pos.mean(axis=1), "rot_mean_deg": angle.mean(axis=1),
+           "width_mean_mm": width.mean(axis=1)}
+    if up is not None:
+        out["height_first_mm"] = jnp.sum((pred[:, 0, :3] - true[:, 0, :3]) * up, axis=-1) * 1e3
+    return out
 
 
 def evaluation_pipeline(pipeline_cfg):
@@ -89,20 +95,24 @@ def open_loop_errors(trained, dataset, *, frames: int = 256, batch: int = 32, se
     norm = trained.norm_stats
 
     @jax.jit
-    def sample_and_compare(params, state, obs, key):
+    def sample_and_compare(params, state, obs, up, key):
         phi, chunk = sample(params, state, {k: v for k, v in obs.items() if k not in ("action", "contact")}, key)
-        errors = chunk_errors(unnormalize_actions(chunk, norm), unnormalize_actions(obs["action"], norm))
+        errors = chunk_errors(unnormalize_actions(chunk, norm), unnormalize_actions(obs["action"], norm), up)
         return dict(errors, phi=phi, contact=obs["contact"])
 
-    def one_batch(frame_index, key):
+    def one_batch(frame_index, up, key):
         # the sampler's own jitted gather (the dataset is its argument, not a constant of this program);
         # with augmentation off its key is unused
         obs, _ = sampler.gather(jax.random.PRNGKey(0), frame_index)
-        return jax.device_get(sample_and_compare(trained.params, trained.model_state, obs, key))
+        return jax.device_get(sample_and_compare(trained.params, trained.model_state, obs, up, key))
 
     padded = np.concatenate([chosen, np.repeat(chosen[-1:], (-chosen.size) % batch)])
+    # world z in each frame's camera frame: row 2 of its episode's camera-to-world rotation
+    episode = np.searchsorted(np.asarray(dataset.episode_ends), padded, side="right")
+    up = np.asarray(dataset["cam_to_world"], np.float32)[episode, 2, :3]
     keys = jax.random.split(jax.random.PRNGKey(seed), padded.size // batch)
-    parts = [one_batch(jnp.asarray(padded[i:i + batch]), keys[i // batch]) for i in range(0, padded.size, batch)]
+    parts = [one_batch(jnp.asarray(padded[i:i + batch]), jnp.asarray(up[i:i + batch]), keys[i // batch])
+             for i in range(0, padded.size, batch)]
     out = {name: np.concatenate([p[name] for p in parts])[:chosen.size] for name in parts[0]}
     if not has_learned_predictor(trained.policy_cfg):
         out.pop("phi"), out.pop("contact")
@@ -137,15 +147,17 @@ def summarize(per_frame: dict) -> dict:
 def format_table(summary: dict) -> str:
     rows = [("all", summary["all"])] + [(f"phase {p}", row) for p, row in summary["by_phase"].items()]
     has_contact = "contact_accuracy" in summary["all"]
-    head = f"{'frames':<10s}{'n':>6s}{'pos0 mm':>10s}{'pos mm':>10s}{'rot deg':>10s}{'width mm':>10s}"
+    head = f"{'frames':<10s}{'n':>6s}{'pos0 mm':>10s}{'pos mm':>10s}{'rot deg':>10s}{'width mm':>10s}{'dz0 mm':>9s}"
     lines = [head + (f"{'φ acc':>8s}{'BCE':>8s}" if has_contact else "")]
     for name, row in rows:
         line = (f"{name:<10s}{row['frames']:>6d}{row['pos_first_mm']['mean']:>10.1f}{row['pos_mean_mm']['mean']:>10.1f}"
-                f"{row['rot_mean_deg']['mean']:>10.1f}{row['width_mean_mm']['mean']:>10.1f}")
+                f"{row['rot_mean_deg']['mean']:>10.1f}{row['width_mean_mm']['mean']:>10.1f}"
+                f"{row['height_first_mm']['mean']:>+9.1f}")
         if has_contact:
             line += f"{row['contact_accuracy']:>8.2f}{row['contact_bce']:>8.3f}"
         lines.append(line)
-    return "\n".join(lines) + "\n(means; openloop.json also has medians and 90th percentiles)"
+    return "\n".join(lines) + ("\n(means; dz0: the first action's signed world-height error, its mean the bias; "
+                               "openloop.json also has medians and 90th percentiles)")
 
 
 def parse_args(argv=None) -> argparse.Namespace:

@@ -88,6 +88,14 @@ def test_chunk_errors_match_numpy():
     np.testing.assert_allclose(got["pos_mean_mm"], dist.mean(1), rtol=1e-4)
     np.testing.assert_allclose(got["rot_mean_deg"], 25.0, atol=1e-2)
     np.testing.assert_allclose(got["width_mean_mm"], 4.0, atol=1e-3)
+    assert "height_first_mm" not in got
+    # the signed world-height error: the first action's offset projected on world z (a random camera pose)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3, 3)))  # (3, 3, 3): a random orthonormal frame per sample
+    up = q[:, 2, :]  # row 2 of camera-to-world rotation = world z in camera coordinates
+    got = openloop.chunk_errors(jnp.asarray(pred, jnp.float32), jnp.asarray(true, jnp.float32),
+                                jnp.asarray(up, jnp.float32))
+    want = np.einsum("bi,bi->b", pred[:, 0, :3] - true[:, 0, :3], up) * 1e3
+    np.testing.assert_allclose(np.asarray(got["height_first_mm"]), want, rtol=1e-4, atol=1e-3)
 
 
 def test_spread_frames():
@@ -118,6 +126,8 @@ def test_errors_on_a_dataset_equal_those_of_the_stored_actions(dataset):
         assert out["pos_first_mm"][i] == pytest.approx(dist[0], rel=1e-3, abs=0.05)
         assert out["pos_mean_mm"][i] == pytest.approx(dist.mean(), rel=1e-3, abs=0.05)
         assert out["width_mean_mm"][i] == pytest.approx(np.abs(0.03 - demo[:, 9]).mean() * 1e3, abs=0.05)
+        # identity camera pose: world up is the camera's z
+        assert out["height_first_mm"][i] == pytest.approx((world[2] - demo[0, 2]) * 1e3, rel=1e-3, abs=0.05)
     np.testing.assert_allclose(out["rot_mean_deg"], 40.0, atol=0.05)
     np.testing.assert_array_equal(out["phase"], dataset["phase"][out["frame_index"]])
     summary = openloop.summarize(out)
@@ -127,7 +137,9 @@ def test_errors_on_a_dataset_equal_those_of_the_stored_actions(dataset):
     assert summary["all"]["contact_accuracy"] == pytest.approx(np.mean(~label))
     want_bce = -np.mean(np.where(label, np.log(0.25), np.log(0.75)))
     assert summary["all"]["contact_bce"] == pytest.approx(want_bce, rel=1e-5)
-    assert "φ acc" in openloop.format_table(summary)
+    table = openloop.format_table(summary)
+    assert "φ acc" in table and "dz0 mm" in table
+    assert summary["all"]["height_first_mm"]["mean"] == pytest.approx(out["height_first_mm"].mean(), rel=1e-6)
 
 
 def _untrained_rise_run(root, task="peel"):
