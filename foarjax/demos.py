@@ -180,9 +180,10 @@ def generate(args) -> dict:
         run = stream_batches(rollout, episode_seeds(args.seed, args.num), args.batch, writer,
                              progress=not args.quiet, desc=f"{args.task} demos")
         close_start = time.perf_counter()
-    close_s = time.perf_counter() - close_start  # checksums, meta.json, the atomic move into place
+    validate_start = time.perf_counter()
+    close_s = validate_start - close_start  # checksums, meta.json, the atomic move into place
     meta = validate_dataset(args.out, expected_task=args.task)
-    validate_s = time.perf_counter() - close_start - close_s
+    validate_s = time.perf_counter() - validate_start
     return {
         "task": args.task, "episodes": args.num, "expert_asr": float(run["success"].mean()),
         "mean_score": float(run["score"].mean()), "std_score": float(run["score"].std()),
