@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--points", type=int, default=20_000, help="points per cloud in the training batch")
     parser.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"))
     parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--sample-repeats", type=int, default=100)
+    parser.add_argument("--sample-repeats", type=int, default=100, help="0 skips the sampling latency")
     parser.add_argument("--sparse-points", type=int, nargs="*", default=[10_000, 50_000, 100_000])
     parser.add_argument("--sparse-batch", type=int, default=1)
     parser.add_argument("--out", required=True, help="JSON output path")
@@ -119,7 +119,9 @@ def main(argv: list[str] | None = None) -> int:
               "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
               "jax": jax.__version__}
     result["train"] = bench_train(cfg, args.batch, args.points, args.repeats)
-    result["sample"] = bench_sample(cfg, args.points, args.sample_repeats)
+    write_json_atomic(args.out, result)  # the train figure survives a later stage cut off by a time limit
+    print(f"train step: {result['train']['step_ms']:.2f} ms, first call {result['train']['first_call_s']:.1f} s", flush=True)
+    result["sample"] = bench_sample(cfg, args.points, args.sample_repeats) if args.sample_repeats > 0 else None
     needs_points = args.policy != "dp"
     result["sparse_encoder"] = (bench_sparse(cfg, args.sparse_points, args.sparse_batch, args.repeats)
                                 if needs_points and args.sparse_points else [])
@@ -132,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'train samples/s':<34s}{t['samples_per_s']:>14.1f}")
     if t["flops_per_sample"] is not None:
         print(f"{'train GFLOP/sample':<34s}{t['flops_per_sample'] / 1e9:>14.2f}")
-    print(f"{'sample latency ms (batch 1)':<34s}{s['latency_ms']:>14.2f}")
+    if s is not None:
+        print(f"{'sample latency ms (batch 1)':<34s}{s['latency_ms']:>14.2f}")
     for row in result["sparse_encoder"]:
         print(f"{'sparse fwd+bwd ms (%d pts, B=%d)' % (row['points'], row['batch']):<34s}{row['fwd_bwd_ms']:>14.2f}")
     print(f"wrote {args.out}")
