@@ -30,7 +30,7 @@ from foarjax.data.pipeline import PipelineConfig
 from foarjax.policy import PolicyConfig, policy_preset
 from foarjax.train_report import (check_empty_clouds, check_sparse_capacity, plot_losses, read_metrics,  # noqa: F401
                                   schedule_forecast_note, summary_table)
-from foarjax.train_fit import fitted_configs, fitted_steps, measure_step_rate
+from foarjax.train_fit import fit_schedule, refit_schedule, refit_step
 from foarjax.train_step import (TrainConfig, TrainState, init_train_state, init_train_state_on_host, make_train_step,
                                 schedule_array)
 
@@ -245,19 +245,13 @@ def restore_train_state(run_dir: str, like: TrainState) -> TrainState:
                       rng=ckpt.rng)
 
 
-def _fit_schedule(cfgs: RunConfigs, step: int, train_step, state, sample_batch, sampler_data, schedule, *,
-                  deadline: float) -> tuple[RunConfigs, dict]:
-    """``cfgs`` with the schedule fitted to the time left until ``deadline`` (``time.perf_counter``) after
-    measuring the rate on a copy of ``state`` (the trial steps' time is spent too)."""
-    rate, timed = measure_step_rate(train_step, state, sample_batch, sampler_data, schedule)
-    seconds_left = deadline - time.perf_counter()
-    steps = fitted_steps(step, rate, seconds_left, cfgs.run.steps)
-    if jax.process_count() > 1:  # every host must run the same schedule: process 0's fit holds
-        from jax.experimental import multihost_utils
-
-        steps = int(multihost_utils.broadcast_one_to_all(np.int32(steps)))
-    return fitted_configs(cfgs, steps), {"steps_per_s": rate, "timed_steps": timed, "steps": steps,
-                                         "seconds_left": seconds_left}
+def _apply_schedule(cfgs: RunConfigs, mesh, run_dir: str, norm_stats, dataset, dataset_path: str, bar):
+    """After a (re)fit: the run config, the schedule argument on the mesh and config.json (rewritten)."""
+    schedule = parallel.put_replicated(schedule_array(cfgs.train), mesh)
+    config = run_config_dict(cfgs, norm_stats=norm_stats, dataset=dataset, dataset_path=dataset_path)
+    artifacts.write_run_config(run_dir, config)
+    bar.total = cfgs.run.steps
+    return cfgs.run, schedule, config
 
 
 def _truncate_metrics(path: str, last_step: int) -> None:
@@ -344,7 +338,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     last_log_time, last_log_step, final, stopped_at = loop_start, first_step, {}, None
     forecast_done = run_cfg.fit_steps
     batch_warnings: list[str] = []
-    fit = None
+    fit, refit, refit_at, fit_cap = None, None, None, run_cfg.steps
     try:
         with tqdm(total=run_cfg.steps, initial=first_step, unit="step", disable=not progress,
                   desc=f"train {run_cfg.policy} on {run_cfg.task}") as bar:
@@ -359,17 +353,23 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                     batch_warnings = (check_empty_clouds(cfgs.policy, batch, log)
                                       + check_sparse_capacity(cfgs.policy, batch, log))
                     if run_cfg.fit_steps and step < run_cfg.steps:
-                        cfgs, fit = _fit_schedule(cfgs, step, train_step, state, sample_batch, sampler_data,
+                        cfgs, fit = fit_schedule(cfgs, step, train_step, state, sample_batch, sampler_data,
                                                   schedule, deadline=loop_start + run_cfg.time_limit_s)
-                        run_cfg, schedule = cfgs.run, parallel.put_replicated(schedule_array(cfgs.train), mesh)
-                        config = run_config_dict(cfgs, norm_stats=norm_stats, dataset=dataset,
-                                                 dataset_path=dataset_path)
-                        artifacts.write_run_config(run_dir, config)
-                        bar.total = run_cfg.steps
+                        run_cfg, schedule, config = _apply_schedule(cfgs, mesh, run_dir, norm_stats, dataset,
+                                                                    dataset_path, bar)
+                        refit_at = refit_step(first_step, cfgs.train.warmup_steps, run_cfg.ckpt_every, run_cfg.steps)
                         log(f"fitted the schedule to the time limit: {fit['steps_per_s']:.1f} steps/s over "
                             f"{fit['timed_steps']} trial steps -> {run_cfg.steps} steps (warm-up "
                             f"{cfgs.train.warmup_steps}); --steps {run_cfg.steps} repeats this run")
                     steady_start = time.perf_counter()
+                elif step == refit_at:
+                    cfgs, refit = refit_schedule(cfgs, step, first_step, steady_start,
+                                                  deadline=loop_start + run_cfg.time_limit_s, cap=fit_cap)
+                    run_cfg, schedule, config = _apply_schedule(cfgs, mesh, run_dir, norm_stats, dataset,
+                                                                dataset_path, bar)
+                    log(f"refitted the schedule at step {step} from the loop's own rate: {refit['steps_per_s']:.1f} "
+                        f"steps/s -> {run_cfg.steps} steps; --steps {run_cfg.steps} "
+                        f"--train.warmup_steps={cfgs.train.warmup_steps} repeats this run")
                 bar.update(1)
                 last = step == run_cfg.steps
                 if step % run_cfg.log_every == 0 or last:
@@ -410,7 +410,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     if last_step > first_step + 1:
         steady = (last_step - first_step - 1) * cfgs.train.batch_size / (loop_end - steady_start)
     return {"run_dir": run_dir, "steps": last_step, "planned_steps": run_cfg.steps, "first_step": first_step,
-            "schedule_done": last_step / cfgs.train.total_steps, "fit": fit,
+            "schedule_done": last_step / cfgs.train.total_steps, "fit": fit, "refit": refit,
             "final": final, "phases_s": phases, "steady_samples_per_s": steady,
             "batch_warnings": batch_warnings,
             "setup_s": setup_s, "total_s": time.perf_counter() - start_time, "devices": mesh.devices.size,

@@ -111,8 +111,12 @@ def summary_table(summary: dict) -> str:
         rows.insert(6, ("first step (s)", f"{phases['first_step_s']:.1f} (compilation included)"))
     if summary.get("fit"):
         fit = summary["fit"]
-        rows.insert(2, ("fitted schedule", f"{fit['steps']} steps for {fit['seconds_left']:.0f} s at "
-                                           f"{fit['steps_per_s']:.1f} steps/s"))
+        text = f"{fit['steps']} steps for {fit['seconds_left']:.0f} s at {fit['steps_per_s']:.1f} steps/s (trial)"
+        if summary.get("refit"):
+            refit = summary["refit"]
+            text += (f"; at step {refit['at_step']} refitted to {refit['steps']} steps at "
+                     f"{refit['steps_per_s']:.1f} steps/s (the loop's own)")
+        rows.insert(2, ("fitted schedule", text))
     if summary.get("steady_samples_per_s"):
         rows.insert(4, ("steady samples/s", f"{summary['steady_samples_per_s']:.1f} (after the first step)"))
     width = max(len(k) for k, _ in rows)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from foarjax import run_artifacts as artifacts
-from foarjax import train_loop
+from foarjax import train_fit, train_loop
 from foarjax.checkpoint import list_checkpoints, load_checkpoint
 from foarjax.data import DatasetError
 
@@ -44,22 +44,43 @@ def runs(tmp_path_factory):
                                resume=True, **quiet)
     # A fitted schedule, the rate stubbed so that the fit is known: 0.95 * 0.00175 steps/s * (2000 s - the
     # first step's time) leaves 3 more steps for any first step under 195 s, so the run is fitted to STEPS.
-    real_measure, timed_steps = train_loop.measure_step_rate, []
+    refitted = _refitted_run(run_cfg)  # before the fitted run, which LATEST must name
+    real_measure, timed_steps = train_fit.measure_step_rate, []
 
     def stub_rate(*args, **kwargs):
         timed_steps.append(real_measure(*args, min_steps=2, min_seconds=0.0, max_steps=2)[1])
         return 0.00175, 2
 
-    train_loop.measure_step_rate = stub_rate
+    train_fit.measure_step_rate = stub_rate
     try:
         fit_cfg = dataclasses.replace(run_cfg("fitted", 10**7), time_limit_s=2000.0, fit_steps=True)
         fit_log = []
         fitted = train_loop.train(train_loop.resolve_configs(fit_cfg), progress=False, log=fit_log.append)
     finally:
-        train_loop.measure_step_rate = real_measure
+        train_fit.measure_step_rate = real_measure
     fitted.update(log_lines=fit_log, trial_steps=timed_steps)
     timed["fitted"] = fitted
+    timed["refitted"] = refitted
     return tmp, full, resumed, timed
+
+
+def _refitted_run(run_cfg):
+    """A fitted run whose trial overestimates the rate (0.05 steps/s -> 95 steps, warm-up 9) and whose loop
+    then runs at a stubbed 0.00175 steps/s: the refit at the warm-up's end (step 9) shortens the schedule
+    to 12 steps (9 + int(0.95 * 0.00175 * ~1990 s) for any elapsed time under ~190 s) and keeps the
+    warm-up. Also the fixed run it must equal: 12 steps with a warm-up of 9."""
+    real_measure, real_rate = train_fit.measure_step_rate, train_fit.refit_rate
+    train_fit.measure_step_rate = lambda *args, **kwargs: (0.05, 2)
+    train_fit.refit_rate = lambda *args: 0.00175
+    try:
+        cfg = dataclasses.replace(run_cfg("refitted", 10**7), time_limit_s=2000.0, fit_steps=True)
+        log = []
+        refitted = train_loop.train(train_loop.resolve_configs(cfg), progress=False, log=log.append)
+    finally:
+        train_fit.measure_step_rate, train_fit.refit_rate = real_measure, real_rate
+    fixed = train_loop.train(train_loop.resolve_configs(run_cfg("fixed12", 12), ["train.warmup_steps=9"]),
+                             progress=False, log=lambda *_: None)
+    return dict(refitted, log_lines=log, fixed=fixed)
 
 
 def _assert_trees_equal(a, b):
@@ -164,6 +185,37 @@ def test_fitted_schedule_is_the_run_of_the_steps_it_chose(runs):
     with pytest.raises(ValueError, match="--steps auto fits the schedule when a run starts"):
         train_loop.train(train_loop.resume_configs(fitted["run_dir"], {"fit_steps": True, "time_limit_s": 9.0}),
                          resume=True, progress=False, log=lambda *_: None)
+
+
+def test_a_trial_that_misjudges_the_rate_is_refitted_from_the_loop_in_the_warm_up(runs):
+    """The refit happens at the warm-up's end, keeps its length, and the run equals the fixed run of the
+    steps it chose with that warm-up, bit for bit (the learning rate so far depended on the warm-up only)."""
+    refitted = runs[3]["refitted"]
+    assert refitted["fit"]["steps"] == 95 and refitted["refit"]["at_step"] == 9
+    assert refitted["refit"]["steps"] == 12 and refitted["steps"] == 12 and refitted["schedule_done"] == 1.0
+    config = artifacts.read_run_config(refitted["run_dir"])
+    assert config["run"]["steps"] == 12 and config["train"]["total_steps"] == 12
+    assert config["train"]["warmup_steps"] == 9
+    assert any("--steps 12 --train.warmup_steps=9 repeats this run" in line for line in refitted["log_lines"])
+    assert "refitted to 12 steps" in train_loop.summary_table(refitted)
+    fixed = refitted["fixed"]
+    a = load_checkpoint(artifacts.run_paths(fixed["run_dir"]).checkpoints)
+    b = load_checkpoint(artifacts.run_paths(refitted["run_dir"]).checkpoints)
+    assert a.step == b.step == 12
+    _assert_trees_equal((a.params, a.opt_state, a.rng), (b.params, b.opt_state, b.rng))
+    rows_a = train_loop.read_metrics(artifacts.run_paths(fixed["run_dir"]).metrics)
+    rows_b = train_loop.read_metrics(artifacts.run_paths(refitted["run_dir"]).metrics)
+    assert [(r["loss"], r["lr"]) for r in rows_a] == [(r["loss"], r["lr"]) for r in rows_b]
+
+
+def test_refit_step_lies_inside_the_warm_up():
+    from foarjax.train_fit import REFIT_MIN_STEPS, refit_step
+
+    assert refit_step(0, 2000, 50, 20000) == 1 + REFIT_MIN_STEPS
+    assert refit_step(0, 2000, 500, 20000) == 1001  # two checkpoint intervals
+    assert refit_step(0, 90, 50, 900) == 90  # capped at the warm-up's end
+    assert refit_step(0, 1, 50, 900) is None  # no loop step left to time
+    assert refit_step(0, 90, 50, 90) is None  # the run ends with the warm-up
 
 
 def test_fitted_steps_arithmetic():

@@ -106,6 +106,7 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
         episode["score"] = final["score"]
         episode["success"] = final["success"] > 0.5
         episode["grasp_kind"] = es.get("grasp_kind", jnp.int32(-1))
+        episode["grasp_error"] = es.get("grasp_error", jnp.zeros(3, jnp.float32))
         return episode
 
     def init(keys):

@@ -200,3 +200,27 @@ def test_bad_names_and_options_raise():
     with pytest.raises(ValueError, match="wipe_general"):
         sim.make("wipe", disturbance="move")
     assert dataclasses.replace(sim.make("wipe_general").cfg).general
+
+
+def test_reach_error_moves_the_grasp_point_by_the_drawn_error_in_the_eraser_frame(task, reset_state):
+    from foarjax.sim.experts import wipe as wipe_expert
+
+    half = (0.02, 0.01, 0.005)
+    exact = wipe_expert.init_expert(jax.random.PRNGKey(3), task, reset_state, wipe_expert.ExpertConfig())
+    errors, points = [], []
+    for seed in range(6):
+        es = wipe_expert.init_expert(jax.random.PRNGKey(seed), task, reset_state,
+                                     wipe_expert.ExpertConfig(reach_error=half))
+        errors.append(np.asarray(es["grasp_error"]))
+        points.append(np.asarray(es["grasp_point"]))
+        base = wipe_expert.init_expert(jax.random.PRNGKey(seed), task, reset_state, wipe_expert.ExpertConfig())
+        rot = np.asarray(reset_state.data.xmat[task.tool_body], np.float64)
+        want = np.asarray(base["grasp_point"], np.float64) + rot @ errors[-1].astype(np.float64)
+        np.testing.assert_allclose(points[-1], want, atol=1e-6)
+        # the rest of the episode's variation is the same draw
+        assert int(es["grasp_kind"]) == int(base["grasp_kind"])
+        assert float(es["free_speed"]) == float(base["free_speed"])
+    errors = np.stack(errors)
+    assert np.all(np.abs(errors) <= np.asarray(half) + 1e-7)
+    assert np.all(errors.std(axis=0) > 0)  # drawn per episode on every axis
+    np.testing.assert_array_equal(np.asarray(exact["grasp_error"]), np.zeros(3))  # demonstrations: no error

@@ -62,6 +62,10 @@ class ExpertConfig:
     grasp_height_jitter: float = 0.003
     off_centre: Vec2 = (0.012, 0.02)  # |lateral| offset along the handle for the off-centre grasp
     yaw_jitter_deg: float = 3.0
+    # half-widths (m) of a per-episode uniform error of the reach, in the eraser's frame (x along the handle,
+    # y across it, z up), added to the grasp point the expert goes to; zero for demonstrations. It measures
+    # how far a reach may miss and still grasp (experiments/grasp_tolerance.py)
+    reach_error: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rows: int = 3
     row_spacing: Vec2 = (0.048, 0.052)
     row_end_margin: float = 0.01  # the pad overshoots the ink area's ends by this much
@@ -142,11 +146,14 @@ def init_expert(key, task, state, cfg: ExpertConfig = ExpertConfig()) -> dict:
     eraser_pos, eraser_rot = state.data.xpos[task.tool_body], state.data.xmat[task.tool_body]
     eraser_yaw = _wrap_half_turn(_yaw_of(eraser_rot))
     # fingers' centre on the handle, from the eraser's pose at reset (it rests until grasped)
-    grasp_point = eraser_pos + eraser_rot @ jnp.stack([lateral, 0.0, height - c.pad_half_size[2]])
+    grasp_error = jnp.asarray(cfg.reach_error, jnp.float32) * jax.random.uniform(
+        jax.random.fold_in(key, 2), (3,), minval=-1.0, maxval=1.0)
+    grasp_point = eraser_pos + eraser_rot @ (jnp.stack([lateral, 0.0, height - c.pad_half_size[2]]) + grasp_error)
     return {
         "subphase": jnp.zeros((), jnp.int32), "wait": jnp.zeros((), jnp.int32),
         "target": state.prev_target,
-        "grasp_kind": kind, "grasp_point": grasp_point, "grasp_height": height, "grasp_lateral": lateral,
+        "grasp_kind": kind, "grasp_error": grasp_error, "grasp_point": grasp_point, "grasp_height": height,
+        "grasp_lateral": lateral,
         "grasp_yaw": eraser_yaw + jnp.deg2rad(cfg.yaw_jitter_deg) * jax.random.uniform(keys[4], (), minval=-1.0,
                                                                                           maxval=1.0),
         "free_speed": _uniform(keys[5], cfg.free_speed), "approach_speed": _uniform(keys[6], cfg.approach_speed),
