@@ -56,6 +56,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out (default: the one in runs/LATEST) from its newest checkpoint")
     parser.add_argument("--ckpt-every", type=int, default=None, help="steps between checkpoints (default 50)")
+    parser.add_argument("--ckpt-min-seconds", type=float, default=None, dest="ckpt_min_s",
+                        help="skip a checkpoint due by steps within this many seconds of the last (default 60; "
+                        "the last step always checkpoints)")
     parser.add_argument("--log-every", type=int, default=None, help="steps between metric lines (default 10)")
     parser.add_argument("--seed", type=int, default=None, help="init, data order and demo seed (default 0)")
     parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
@@ -98,7 +101,8 @@ def run_changes(args: argparse.Namespace) -> dict:
     """The ``RunConfig`` fields set by flags (flags left out keep the defaults, or the resumed run's)."""
     flags = {"task": args.task, "policy": args.policy, "preset": args.preset, "steps": args.steps,
              "data_dir": args.data, "num_demos": args.num_demos, "out_dir": args.out,
-             "ckpt_every": args.ckpt_every, "log_every": args.log_every, "seed": args.seed,
+             "ckpt_every": args.ckpt_every, "ckpt_min_s": args.ckpt_min_s, "log_every": args.log_every,
+             "seed": args.seed,
              "time_limit_s": args.time_limit}
     if args.steps == "auto":
         flags.update(steps=AUTO_STEPS_CAP, fit_steps=True)

@@ -44,7 +44,9 @@ class RunConfig:
 
     task / policy / preset: names (``foarjax.sim.TASK_NAMES``, ``foarjax.policy.names()``, paper / small /
     tiny). steps: train steps. ckpt_every / log_every: steps between checkpoints / metric lines (a
-    checkpoint and a line are also written at the last step); keep_last: checkpoints kept. data_dir:
+    checkpoint and a line are also written at the last step); ckpt_min_s: a checkpoint due by steps is
+    skipped if the last one is more recent than this (s; a GPU runs 50 steps in about a second, and each
+    checkpoint costs 0.1-1 s); keep_last: checkpoints kept. data_dir:
     dataset folder (default ``data/<task>``); if it holds no dataset, ``num_demos`` episodes are generated
     there first, at ``demo_camera`` (W, H) resolution (None: the task's) and capped at ``demo_max_steps``
     control steps (None: the task's). out_dir: the run folder (default ``runs/<task>-<policy>-<time>``).
@@ -62,6 +64,7 @@ class RunConfig:
     preset: str = "small"
     steps: int = 150
     ckpt_every: int = 50
+    ckpt_min_s: float = 60.0
     keep_last: int = 3
     log_every: int = 10
     seed: int = 0
@@ -77,6 +80,8 @@ class RunConfig:
         for name in ("steps", "ckpt_every", "keep_last", "log_every", "num_demos"):
             if getattr(self, name) < 1:
                 raise ValueError(f"run.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.ckpt_min_s >= 0:
+            raise ValueError(f"run.ckpt_min_s must be >= 0 seconds, got {self.ckpt_min_s}")
         if self.time_limit_s is not None and not self.time_limit_s > 0:
             raise ValueError(f"run.time_limit_s must be > 0 seconds, got {self.time_limit_s}")
         if self.fit_steps and self.time_limit_s is None:
@@ -336,6 +341,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     metrics_file = open(paths.metrics, "a")
     loop_start = time.perf_counter()
     last_log_time, last_log_step, final, stopped_at = loop_start, first_step, {}, None
+    last_ckpt_time = loop_start
     forecast_done = run_cfg.fit_steps
     batch_warnings: list[str] = []
     fit, refit, refit_at, fit_cap = None, None, None, run_cfg.steps
@@ -390,8 +396,10 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                     metrics_file.flush()
                     last_log_time, last_log_step = now, step
                     bar.set_postfix(loss=f"{values['loss']:.4f}", samples_s=f"{rate:.1f}")
-                if step % run_cfg.ckpt_every == 0 or last:
+                if last or (step % run_cfg.ckpt_every == 0
+                            and time.perf_counter() - last_ckpt_time >= run_cfg.ckpt_min_s):
                     save_train_state(run_dir, state, config, run_cfg.keep_last)
+                    last_ckpt_time = time.perf_counter()
                 if stopped_at is not None:
                     log(f"time limit of {run_cfg.time_limit_s:.0f} s reached: stopped at step {step} of "
                         f"{run_cfg.steps} (continue with --resume)")

@@ -27,9 +27,9 @@ def runs(tmp_path_factory):
 
     def run_cfg(name, steps):
         # The demo settings match tests/test_demos.py's end-to-end run, so the expert rollout compiles once.
-        return train_loop.RunConfig(task=TASK, policy=POLICY, preset="tiny", steps=steps, ckpt_every=2, log_every=1,
-                                    seed=3, data_dir=str(tmp / "data"), num_demos=2, demo_camera=(16, 12),
-                                    demo_max_steps=4, out_dir=str(tmp / "runs" / name))
+        return train_loop.RunConfig(task=TASK, policy=POLICY, preset="tiny", steps=steps, ckpt_every=2,
+                                    ckpt_min_s=0.0, log_every=1, seed=3, data_dir=str(tmp / "data"), num_demos=2,
+                                    demo_camera=(16, 12), demo_max_steps=4, out_dir=str(tmp / "runs" / name))
 
     overrides = [f"train.total_steps={STEPS}"]
     full = train_loop.train(train_loop.resolve_configs(run_cfg("full", STEPS), overrides), **quiet)
@@ -206,6 +206,18 @@ def test_a_trial_that_misjudges_the_rate_is_refitted_from_the_loop_in_the_warm_u
     rows_a = train_loop.read_metrics(artifacts.run_paths(fixed["run_dir"]).metrics)
     rows_b = train_loop.read_metrics(artifacts.run_paths(refitted["run_dir"]).metrics)
     assert [(r["loss"], r["lr"]) for r in rows_a] == [(r["loss"], r["lr"]) for r in rows_b]
+
+
+def test_a_checkpoint_due_by_steps_waits_for_ckpt_min_s(runs):
+    """With a minimum interval longer than the run, only the last step checkpoints."""
+    tmp = runs[0]
+    run_dir = str(tmp / "runs" / "sparse_ckpts")
+    cfg = train_loop.RunConfig(task=TASK, policy=POLICY, preset="tiny", steps=3, ckpt_every=1, ckpt_min_s=1e6,
+                               log_every=1, seed=3, data_dir=str(tmp / "data"), out_dir=run_dir)
+    train_loop.train(train_loop.resolve_configs(cfg), progress=False, log=lambda *_: None)
+    assert [s for s, _ in list_checkpoints(artifacts.run_paths(run_dir).checkpoints)] == [3]
+    with pytest.raises(ValueError, match="ckpt_min_s"):
+        train_loop.RunConfig(ckpt_min_s=-1.0)
 
 
 def test_refit_step_lies_inside_the_warm_up():
