@@ -84,18 +84,10 @@ def loop_rate(step: int, first_step: int, steady_start: float, now: float) -> fl
 refit_rate = loop_rate  # what the refit times the loop with (a module name, so tests can set the rate)
 
 
-def refit_configs(cfgs, step: int, rate: float, seconds_left: float, cap: int):
-    """``cfgs`` refitted at ``step`` to ``rate`` steps/s over ``seconds_left`` (at most ``cap`` steps, the
-    run's own limit): the schedule's length changes, its warm-up (still running, so the learning rate so
-    far depends on it alone) stays."""
-    steps = fitted_steps(step, rate, seconds_left, cap)
-    return fitted_configs(cfgs, steps, warmup=cfgs.train.warmup_steps)
-
-
 def fit_schedule(cfgs, step: int, train_step, state, sample_batch, sampler_data, schedule, *,
                  deadline: float) -> tuple[object, dict]:
-    """``cfgs`` (``train_loop.RunConfigs``) with the schedule fitted to the time left until ``deadline`` (``time.perf_counter``) after
-    measuring the rate on a copy of ``state`` (the trial steps' time is spent too)."""
+    """``cfgs`` (``train_loop.RunConfigs``) with the schedule fitted to the time left until ``deadline``
+    (``time.perf_counter``) after measuring the rate on a copy of ``state`` (the trial's time is spent too)."""
     rate, timed = measure_step_rate(train_step, state, sample_batch, sampler_data, schedule)
     seconds_left = deadline - time.perf_counter()
     steps = _broadcast_steps(fitted_steps(step, rate, seconds_left, cfgs.run.steps))
@@ -114,11 +106,11 @@ def _broadcast_steps(steps: int) -> int:
 
 def refit_schedule(cfgs, step: int, first_step: int, steady_start: float, *, deadline: float,
                    cap: int) -> tuple[object, dict]:
-    """``cfgs`` refitted from the loop's own rate since ``steady_start`` (``train_fit.refit_configs``)."""
+    """``cfgs`` refitted at ``step`` from the loop's own rate since ``steady_start``, at most ``cap`` steps
+    (the run's own limit): the schedule's length changes, its warm-up (still running, so the learning
+    rate so far depends on it alone) stays."""
     now = time.perf_counter()
     rate = refit_rate(step, first_step, steady_start, now)
-    refitted = refit_configs(cfgs, step, rate, deadline - now, cap)
-    steps = _broadcast_steps(refitted.run.steps)
-    if steps != refitted.run.steps:  # process 0's length, the warm-up kept
-        refitted = fitted_configs(cfgs, steps, warmup=cfgs.train.warmup_steps)
-    return refitted, {"at_step": step, "steps_per_s": rate, "steps": steps, "seconds_left": deadline - now}
+    steps = _broadcast_steps(fitted_steps(step, rate, deadline - now, cap))
+    return (fitted_configs(cfgs, steps, warmup=cfgs.train.warmup_steps),
+            {"at_step": step, "steps_per_s": rate, "steps": steps, "seconds_left": deadline - now})

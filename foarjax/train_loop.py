@@ -360,21 +360,22 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                                       + check_sparse_capacity(cfgs.policy, batch, log))
                     if run_cfg.fit_steps and step < run_cfg.steps:
                         cfgs, fit = fit_schedule(cfgs, step, train_step, state, sample_batch, sampler_data,
-                                                  schedule, deadline=loop_start + run_cfg.time_limit_s)
+                                                 schedule, deadline=loop_start + run_cfg.time_limit_s)
                         run_cfg, schedule, config = _apply_schedule(cfgs, mesh, run_dir, norm_stats, dataset,
                                                                     dataset_path, bar)
-                        refit_at = refit_step(first_step, cfgs.train.warmup_steps, run_cfg.ckpt_every, run_cfg.steps)
+                        refit_at = refit_step(first_step, cfgs.train.warmup_steps, run_cfg.ckpt_every,
+                                              run_cfg.steps)
                         log(f"fitted the schedule to the time limit: {fit['steps_per_s']:.1f} steps/s over "
                             f"{fit['timed_steps']} trial steps -> {run_cfg.steps} steps (warm-up "
                             f"{cfgs.train.warmup_steps}); --steps {run_cfg.steps} repeats this run")
                     steady_start = time.perf_counter()
                 elif step == refit_at:
                     cfgs, refit = refit_schedule(cfgs, step, first_step, steady_start,
-                                                  deadline=loop_start + run_cfg.time_limit_s, cap=fit_cap)
+                                                 deadline=loop_start + run_cfg.time_limit_s, cap=fit_cap)
                     run_cfg, schedule, config = _apply_schedule(cfgs, mesh, run_dir, norm_stats, dataset,
                                                                 dataset_path, bar)
-                    log(f"refitted the schedule at step {step} from the loop's own rate: {refit['steps_per_s']:.1f} "
-                        f"steps/s -> {run_cfg.steps} steps; --steps {run_cfg.steps} "
+                    log(f"refitted the schedule at step {step} from the loop's own rate: "
+                        f"{refit['steps_per_s']:.1f} steps/s -> {run_cfg.steps} steps; --steps {run_cfg.steps} "
                         f"--train.warmup_steps={cfgs.train.warmup_steps} repeats this run")
                 bar.update(1)
                 last = step == run_cfg.steps
