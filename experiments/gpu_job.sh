@@ -1,0 +1,75 @@
+#!/bin/bash
+# The GPU job behind docs/results.md and docs/performance.md: stages run in order, each one's logs and
+# small outputs collected under RESULTS (default results/) and packed into PACK (default RESULTS.tgz) after
+# every stage, so a job cut off by its time limit keeps what finished. Datasets and runs that already
+# exist are reused.
+#
+#   bash experiments/gpu_job.sh demos train:rise:auto eval:rise openloop:rise
+#   TL=300 bash experiments/gpu_job.sh demos train:foar:auto:noaug eval:foar-noaug openloop:foar-noaug
+#   bash experiments/gpu_job.sh bench_policy_b240 bench_sim
+#
+# stages: demos | train:P[:N|auto][:noaug] | eval:R | openloop:R | bench_policy_b240 | bench_sim | sim_contact
+#   (P a policy, R a run name: P or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
+# env: RESULTS; LIMIT (s, the job's own budget: later stages get what is left, default 600);
+#   TL (train time limit, s, default 200); EPS (eval episodes, 200); OL_FRAMES (256);
+#   SIM_TASKS, SIM_ENVS, SIM_START, SIM_CENVS (bench_sim / sim_contact); BP_LIMIT (bench_policy_b240 cap, s)
+set -u
+T0=$(date +%s); LIMIT=${LIMIT:-600}
+R=${RESULTS:-results}; PACK=${PACK:-$R.tgz}; mkdir -p "$R"
+left() { echo $((LIMIT - ($(date +%s) - T0))); }
+pack() { tar czf "$PACK.tmp" -C "$R" . && mv "$PACK.tmp" "$PACK"; }
+log() { echo "[job $(( $(date +%s) - T0 ))s] $*"; }
+export PYTHONUNBUFFERED=1 PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
+
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt" 2>/dev/null
+python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)" \
+  | tee -a "$R/gpu.txt"
+
+for st in "$@"; do
+  log "stage $st (left $(left) s)"
+  IFS=: read -r kind a b c <<< "$st"
+  case $kind in
+    demos)
+      if [ -f data/wipe/meta.json ]; then log "demos exist, reused"; else
+        python3 -m foarjax.demos --task wipe --num 50 --batch 50 --seed 0 --out data/wipe --quiet > "$R/demos.log" 2>&1
+        log "demos rc=$?"; tail -25 "$R/demos.log"; fi
+      cp data/wipe/demos_summary.json "$R/" 2>/dev/null ;;
+    train)
+      P=$a; N=${b:-auto}; extra=""; name=wipe-$P
+      if [ "${c:-}" = noaug ]; then extra="--pipeline.augment.spatial=False"; name=wipe-$P-noaug; fi
+      if [ -d "runs/$name/checkpoints" ]; then log "run $name exists, reused"; else
+        python3 -m foarjax.train --task wipe --policy "$P" --preset small --steps "$N" --time-limit "${TL:-200}" \
+          --data data/wipe --out "runs/$name" --train.batch_size=64 --train.ema=True --log-every 50 --quiet \
+          $extra > "$R/train_$name.log" 2>&1
+        log "train rc=$?"; tail -14 "$R/train_$name.log"; fi
+      mkdir -p "$R/$name"; cp "runs/$name/config.json" "runs/$name/metrics.jsonl" "runs/$name/loss.png" "$R/$name/" ;;
+    eval)
+      name=wipe-$a
+      python3 -m foarjax.rollout --ckpt "runs/$name" --episodes "${EPS:-200}" --batch "${EPS:-200}" --videos 1 \
+        --out "runs/$name/eval" --quiet > "$R/eval_$name.log" 2>&1
+      log "eval rc=$?"; tail -30 "$R/eval_$name.log"
+      mkdir -p "$R/$name/eval"; cp runs/"$name"/eval/*.json runs/"$name"/eval/*.png "$R/$name/eval/" ;;
+    openloop)
+      name=wipe-$a; mkdir -p "$R/$name"
+      python3 -m foarjax.openloop --ckpt "runs/$name" --frames "${OL_FRAMES:-256}" --out "$R/$name/openloop.json" \
+        > "$R/openloop_$name.log" 2>&1
+      log "openloop rc=$?"; tail -12 "$R/openloop_$name.log" ;;
+    bench_policy_b240)
+      timeout "${BP_LIMIT:-480}" python3 experiments/bench/policy.py --preset paper --batch 240 --points 20000 \
+        --repeats 5 --sample-repeats 0 --sparse-points --out "$R/policy_paper_b240.json" > "$R/bench_policy_b240.log" 2>&1
+      log "bench_policy rc=$?"; tail -12 "$R/bench_policy_b240.log" ;;
+    bench_sim)
+      timeout $(( $(left) - 15 )) python3 experiments/bench/sim.py --tasks "${SIM_TASKS:-wipe}" \
+        --envs "${SIM_ENVS:-1,8,64,512,4096,8192}" --steps 10 --reps 2 --threads "$(nproc)" --out "$R/sim_envs.json" \
+        > "$R/bench_sim.log" 2>&1
+      log "bench_sim rc=$?"; tail -40 "$R/bench_sim.log" ;;
+    sim_contact)
+      timeout $(( $(left) - 15 )) python3 experiments/bench/sim.py --tasks "${SIM_TASKS:-peel,chop}" \
+        --envs "${SIM_CENVS:-8192}" --steps 10 --reps 2 --render off --start-step "${SIM_START:-60}" \
+        --threads "$(nproc)" --out "$R/sim_contact.json" > "$R/sim_contact.log" 2>&1
+      log "sim_contact rc=$?"; tail -20 "$R/sim_contact.log" ;;
+    *) log "unknown stage $st" ;;
+  esac
+  pack
+done
+log "all done"
