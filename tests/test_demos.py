@@ -89,7 +89,7 @@ def test_argument_errors(capsys):
 
 
 def test_previews_of_a_synthetic_dataset(tmp_path):
-    import open3d as o3d
+    o3d = pytest.importorskip("open3d", exc_type=ImportError)  # also when libusb-1.0 is missing
 
     episodes = synthetic_episode_batch(np.random.default_rng(0))
     write_dataset(tmp_path / "ds", episodes, task="wipe", generator_config={})

@@ -232,7 +232,7 @@ def test_depth_noise_statistics():
 
 
 def test_depth_to_points_against_open3d():
-    o3d = pytest.importorskip("open3d")
+    o3d = pytest.importorskip("open3d", exc_type=ImportError)  # also when libusb-1.0 is missing
     rng = np.random.default_rng(2)
     depth = rng.uniform(0.3, 1.2, (HEIGHT, WIDTH)).astype(np.float32)
     depth[rng.random((HEIGHT, WIDTH)) < 0.2] = 0.0
