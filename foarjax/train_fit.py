@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 FIT_MARGIN = 0.95  # share of the time left that is scheduled (rate noise, checkpoints, the last metric line)
-REFIT_MIN_STEPS = 200  # loop steps timed before the refit (at least two checkpoint intervals)
+REFIT_MIN_STEPS = 200  # loop steps timed before the refit (more where two checkpoint intervals are longer)
 
 
 def fitted_steps(done: int, steps_per_s: float, seconds_left: float, cap: int, margin: float = FIT_MARGIN) -> int:

@@ -30,7 +30,7 @@ from foarjax.data.pipeline import PipelineConfig
 from foarjax.policy import PolicyConfig, policy_preset
 from foarjax.train_report import (check_empty_clouds, check_sparse_capacity, plot_losses, read_metrics,  # noqa: F401
                                   schedule_forecast_note, summary_table)
-from foarjax.train_fit import fit_schedule, refit_schedule, refit_step
+from foarjax.train_fit import fit_schedule, loop_rate, refit_schedule, refit_step
 from foarjax.train_step import (TrainConfig, TrainState, init_train_state, init_train_state_on_host, make_train_step,
                                 schedule_array)
 
@@ -387,7 +387,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                     rate = (step - last_log_step) * cfgs.train.batch_size / max(now - last_log_time, 1e-9)
                     if run_cfg.time_limit_s is not None and not forecast_done and step > first_step + 1:
                         forecast_done = True
-                        note = schedule_forecast_note(step, (step - first_step - 1) / max(now - steady_start, 1e-9),
+                        note = schedule_forecast_note(step, loop_rate(step, first_step, steady_start, now),
                                                       run_cfg.time_limit_s - (now - loop_start),
                                                       cfgs.train.total_steps)
                         if note:
@@ -417,7 +417,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     last_step = stopped_at if stopped_at is not None else run_cfg.steps
     steady = None
     if last_step > first_step + 1:
-        steady = (last_step - first_step - 1) * cfgs.train.batch_size / (loop_end - steady_start)
+        steady = loop_rate(last_step, first_step, steady_start, loop_end) * cfgs.train.batch_size
     return {"run_dir": run_dir, "steps": last_step, "planned_steps": run_cfg.steps, "first_step": first_step,
             "schedule_done": last_step / cfgs.train.total_steps, "fit": fit, "refit": refit,
             "final": final, "phases_s": phases, "steady_samples_per_s": steady,
