@@ -9,6 +9,7 @@
 #   bash experiments/gpu_job.sh bench_policy_b240 bench_sim
 #
 # stages: demos | train:P[:N|auto][:noaug] | eval:R | openloop:R | bench_policy_b240 | bench_sim | sim_contact
+#   | probe[:P[:steps[:scenes]]] (experiments/localization_probe.py, batch 64; scenes 0 = fresh draws)
 #   (P a policy, R a run name: P or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
 # env: RESULTS; LIMIT (s, the job's own budget: later stages get what is left, default 600);
 #   TL (train time limit, s, default 200); EPS (eval episodes, 200); OL_FRAMES (256);
@@ -68,6 +69,11 @@ for st in "$@"; do
         --envs "${SIM_CENVS:-8192}" --steps 10 --reps 2 --render off --start-step "${SIM_START:-60}" \
         --threads "$(nproc)" --out "$R/sim_contact.json" > "$R/sim_contact.log" 2>&1
       log "sim_contact rc=$?"; tail -20 "$R/sim_contact.log" ;;
+    probe)
+      P=${a:-rise}; N=${b:-4000}; S=${c:-50}
+      timeout $(( $(left) - 10 )) python3 experiments/localization_probe.py --policy "$P" --preset small --steps "$N" \
+        --batch 64 --scenes "$S" --eval-every 500 --out "$R/probe_${P}_$S" > "$R/probe_${P}_$S.log" 2>&1
+      log "probe rc=$?"; tail -12 "$R/probe_${P}_$S.log" ;;
     *) log "unknown stage $st" ;;
   esac
   pack
