@@ -5,12 +5,12 @@
 # exist are reused.
 #
 #   bash experiments/gpu_job.sh demos train:rise:auto eval:rise openloop:rise
-#   TL=300 bash experiments/gpu_job.sh demos train:foar:auto:noaug eval:foar-noaug openloop:foar-noaug
+#   TL=300 bash experiments/gpu_job.sh demos train:foar:auto:aug eval:foar-aug openloop:foar-aug
 #   bash experiments/gpu_job.sh bench_policy_b240 bench_sim
 #
-# stages: demos | train:P[:N|auto][:noaug] | eval:R | openloop:R | bench_policy_b240 | bench_sim | sim_contact
+# stages: demos | train:P[:N|auto][:aug|:noaug] | eval:R | openloop:R | bench_policy_b240 | bench_sim | sim_contact
 #   | probe[:P[:steps[:scenes]]] (experiments/localization_probe.py, batch 64; scenes 0 = fresh draws)
-#   (P a policy, R a run name: P or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
+#   (P a policy, R a run name: P, P-aug or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
 # env: RESULTS; LIMIT (s, the job's own budget: later stages get what is left, default 600);
 #   TL (train time limit, s, default 200); EPS (eval episodes, 200); OL_FRAMES (256);
 #   SIM_TASKS, SIM_ENVS, SIM_START, SIM_CENVS (bench_sim / sim_contact); BP_LIMIT (bench_policy_b240 cap, s)
@@ -37,7 +37,9 @@ for st in "$@"; do
       cp data/wipe/demos_summary.json "$R/" 2>/dev/null ;;
     train)
       P=$a; N=${b:-auto}; extra=""; name=wipe-$P
+      # spatial augmentation is off by default; ":aug" turns it on, ":noaug" names the default explicitly
       if [ "${c:-}" = noaug ]; then extra="--pipeline.augment.spatial=False"; name=wipe-$P-noaug; fi
+      if [ "${c:-}" = aug ]; then extra="--pipeline.augment.spatial=True"; name=wipe-$P-aug; fi
       if [ -d "runs/$name/checkpoints" ]; then log "run $name exists, reused"; else
         python3 -m foarjax.train --task wipe --policy "$P" --preset small --steps "$N" --time-limit "${TL:-200}" \
           --data data/wipe --out "runs/$name" --train.batch_size=64 --train.ema=True --log-every 50 --quiet \

@@ -74,7 +74,9 @@ class PipelineConfig:
     # raw thresholds mislabel whole episodes: of two wipe demos, one was "contact" at every step.
     contact_tare: bool = True
     contact_tare_s: float = 0.5
-    augment: AugmentConfig = AugmentConfig()
+    # Spatial augmentation is off by default: the simulated camera never moves, and with RISE's ±0.2 m /
+    # ±30° the wipe policies never learned to grasp (docs/decisions/data_pipeline.md, docs/results.md).
+    augment: AugmentConfig = AugmentConfig(spatial=False)
 
     def __post_init__(self):
         if self.crop_frame not in ("world", "camera"):
