@@ -12,7 +12,8 @@
 #   | probe[:P[:steps[:scenes]]] (experiments/localization_probe.py, batch 64; scenes 0 = fresh draws)
 #   (P a policy, R a run name: P, P-aug or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
 # env: RESULTS; LIMIT (s, the job's own budget: later stages get what is left, default 600);
-#   TL (train time limit, s, default 200); EPS (eval episodes, 200); OL_FRAMES (256);
+#   TL (train time limit, s, default 200; a run it cuts short continues with RESUME=1 in a later call on the
+#   same machine, e.g. RESUME=1 bash experiments/gpu_job.sh train:foar:8145 eval:foar); EPS (eval episodes, 200); OL_FRAMES (256);
 #   SIM_TASKS, SIM_ENVS, SIM_START, SIM_CENVS (bench_sim / sim_contact); BP_LIMIT (bench_policy_b240 cap, s)
 set -u
 T0=$(date +%s); LIMIT=${LIMIT:-600}
@@ -40,7 +41,12 @@ for st in "$@"; do
       # spatial augmentation is off by default; ":aug" turns it on, ":noaug" names the default explicitly
       if [ "${c:-}" = noaug ]; then extra="--pipeline.augment.spatial=False"; name=wipe-$P-noaug; fi
       if [ "${c:-}" = aug ]; then extra="--pipeline.augment.spatial=True"; name=wipe-$P-aug; fi
-      if [ -d "runs/$name/checkpoints" ]; then log "run $name exists, reused"; else
+      if [ -d "runs/$name/checkpoints" ] && [ "${RESUME:-0}" = 1 ]; then
+        steps=""; [ "$N" != auto ] && steps="--steps $N"
+        python3 -m foarjax.train --out "runs/$name" --resume $steps --time-limit "${TL:-200}" --log-every 50 --quiet \
+          >> "$R/train_$name.log" 2>&1
+        log "train (resumed) rc=$?"; tail -14 "$R/train_$name.log"
+      elif [ -d "runs/$name/checkpoints" ]; then log "run $name exists, reused"; else
         python3 -m foarjax.train --task wipe --policy "$P" --preset small --steps "$N" --time-limit "${TL:-200}" \
           --data data/wipe --out "runs/$name" --train.batch_size=64 --train.ema=True --log-every 50 --quiet \
           $extra > "$R/train_$name.log" 2>&1
