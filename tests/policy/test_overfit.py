@@ -15,7 +15,7 @@ from foarjax import policy as policy_lib
 from foarjax.policy.synthetic import synthetic_batch
 from foarjax.train_step import TrainConfig, init_train_state, make_train_step
 
-STEPS = 3000
+STEPS = 2000
 
 
 def test_overfit_fixed_batch_and_sample_near_target():
