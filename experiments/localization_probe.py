@@ -21,7 +21,6 @@ Prints a table per evaluation; writes ``probe.json`` and ``probe.png`` into ``--
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import os
 import time
@@ -103,6 +102,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/localization_probe")
     args = ap.parse_args(argv)
+    if args.steps % args.eval_every:
+        ap.error(f"--steps {args.steps} must be a multiple of --eval-every {args.eval_every}")
 
     pol = policy_lib.get(args.policy)
     cfg = policy_lib.policy_preset(args.preset, args.policy)
@@ -150,7 +151,7 @@ def main(argv=None) -> dict:
     held_obs, _, held_target = scenes(k_eval, args.eval_scenes, args.points, horizon)
     n_train_eval = min(args.eval_scenes, max(args.scenes, 1))
     train_obs = jax.tree_util.tree_map(lambda a: a[:n_train_eval], pool[0])
-    train_target = pool[2][:n_train_eval]
+    train_actions, train_target = pool[1][:n_train_eval], pool[2][:n_train_eval]
     mean_guess = np.linalg.norm(np.asarray(held_target) - np.asarray(held_target).mean(0), axis=-1) * 1000
     print(f"{args.policy} {args.preset}: batch {args.batch}, {args.points} points, "
           f"{args.scenes or 'fresh'} training scenes; ignoring the cloud misses by "
@@ -170,9 +171,7 @@ def main(argv=None) -> dict:
         train, _ = (np.asarray(a) for a in first_action_error_mm(params, state.model_state, train_obs,
                                                                  train_target, jax.random.PRNGKey(8)))
         # BatchNorm check: the loss of the same noise draws with batch statistics and with running ones
-        n = min(64, max(args.scenes, 1))
-        loss_args = (params, state.model_state, jax.tree_util.tree_map(lambda a: a[:n], pool[0]), pool[1][:n],
-                     jax.random.PRNGKey(9))
+        loss_args = (params, state.model_state, train_obs, train_actions, jax.random.PRNGKey(9))
         loss_batch_stats = float(denoising_loss(*loss_args, train=True))
         loss_running_stats = float(denoising_loss(*loss_args, train=False))
         row = {"step": done, "loss": float(losses[-50:].mean()),
