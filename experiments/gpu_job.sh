@@ -57,6 +57,8 @@ for st in "$@"; do
       python3 -m foarjax.rollout --ckpt "runs/$name" --episodes "${EPS:-200}" --batch "${EPS:-200}" --videos 1 \
         --out "runs/$name/eval" --quiet > "$R/eval_$name.log" 2>&1
       log "eval rc=$?"; tail -30 "$R/eval_$name.log"
+      python3 experiments/eval_breakdown.py "runs/$name/eval/metrics.json" --out "runs/$name/eval/breakdown.json" \
+        > "$R/breakdown_$name.md" 2>&1; cat "$R/breakdown_$name.md"
       mkdir -p "$R/$name/eval"; cp runs/"$name"/eval/*.json runs/"$name"/eval/*.png "$R/$name/eval/" ;;
     openloop)
       name=wipe-$a; mkdir -p "$R/$name"

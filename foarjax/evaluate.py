@@ -185,6 +185,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
     """``run(keys (B, 2)) -> dict`` of numpy-convertible arrays (one compile per B):
 
     metrics: task metrics of the final state (B,) each, plus ft_fault and action_fault (0/1).
+    diagnostics: ``task.episode_diagnostics`` of the final state (B,) each (wipe: grasp_height).
     trajectory (B, T) unless noted: phi (the φ Algorithm 1 used, after the mode's override), phi_pred
     (raw prediction), force_norm, torque_norm (latest tared sample, N and N·m), action (B, T, 10) executed
     world target, valid (a chunk covered the step), shifted, use_contact, progress; inferred (T,) bool.
@@ -281,11 +282,13 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
     def finish(carry, traj, extras, params, model_state, keys):
         metrics = dict(jax.vmap(task.metrics)(carry.states), ft_fault=carry.ft_fault.astype(jnp.float32),
                        action_fault=carry.action_fault.astype(jnp.float32))
+        diagnostics = jax.vmap(task.episode_diagnostics)(carry.states)
         traj = dict(traj)
         inferred = traj.pop("inferred")
         trajectory = {k: jnp.swapaxes(v, 0, 1) for k, v in traj.items() if k != "ft_samples"}
         trajectory["inferred"] = inferred
-        out = {"metrics": metrics, "trajectory": trajectory, "frames": jnp.swapaxes(carry.frames, 0, 1),
+        out = {"metrics": metrics, "diagnostics": diagnostics, "trajectory": trajectory,
+               "frames": jnp.swapaxes(carry.frames, 0, 1),
                "inference_count": carry.inferences, "ft_history": carry.ft_history}
         if eval_cfg.record_ft:
             out["ft_samples"] = jnp.swapaxes(traj["ft_samples"], 0, 1)
@@ -313,7 +316,8 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
 def evaluate(task, trained, eval_cfg: EvalConfig, *, progress: Optional[Callable[[int, int], None]] = None) -> dict:
     """All ``eval_cfg.episodes`` episodes in batches of ``eval_cfg.batch`` (one compiled function; the
     last batch is padded with extra keys whose episodes are dropped). Returns host numpy arrays:
-    ``metrics`` (E,) each, ``trajectory`` (E, T, ...), ``frames`` of the first batch's video envs,
+    ``metrics`` (E,) each, ``diagnostics`` (E,) each (``task.episode_diagnostics``, NaN where undefined),
+    ``trajectory`` (E, T, ...), ``frames`` of the first batch's video envs,
     ``timing`` (compile_s, run_s, episodes_per_s, control_steps_per_s) and ``num_steps``."""
     import time
 
@@ -337,7 +341,8 @@ def evaluate(task, trained, eval_cfg: EvalConfig, *, progress: Optional[Callable
     trajectory = cat("trajectory")
     trajectory["inferred"] = np.asarray(results[0]["trajectory"]["inferred"])
     episodes_run = num_batches * batch
-    return {"metrics": cat("metrics"), "trajectory": trajectory, "frames": np.asarray(results[0]["frames"]),
+    return {"metrics": cat("metrics"), "diagnostics": cat("diagnostics"), "trajectory": trajectory,
+            "frames": np.asarray(results[0]["frames"]),
             "num_steps": run.num_steps, "inference_count": int(results[0]["inference_count"]),
             "timing": {"compile_s": compile_s, "run_s": run_s, "batch": batch, "batches": num_batches,
                        "episodes_per_s": episodes_run / run_s,

@@ -115,6 +115,8 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
         "train_step": int(trained.step), "eval_config": to_dict(eval_cfg), "reactive_switch": args.reactive,
         "num_steps": result["num_steps"], "inferences_per_episode": result["inference_count"],
         "per_episode": {k: np.asarray(v).tolist() for k, v in metrics.items()},
+        "per_episode_diagnostics": {k: [None if np.isnan(x) else float(x) for x in np.asarray(v)]
+                                    for k, v in result["diagnostics"].items()},
         "aggregate": summary,
         "throughput": dict(result["timing"], device=f"{device.platform}: {device.device_kind}"),
         "files": {k: os.path.basename(v) for k, v in files.items()},

@@ -36,6 +36,7 @@ def test_cli_writes_metrics_video_and_plot(run_dir, tmp_path, capsys):
         result = json.load(f)
     assert result["task"] == "peel" and result["policy"] == "foar" and result["train_step"] == 3
     assert result["num_steps"] == 9 and result["inferences_per_episode"] == 2
+    assert result["per_episode_diagnostics"] == {}  # peel has none; wipe reports grasp_height
     for name in ("score", "asr_grasp", "asr_peel", "success", "ft_fault"):
         values = result["per_episode"][name]
         assert len(values) == 3 and all(np.isfinite(values)), name  # 2 batches, the padded 4th episode dropped

@@ -224,3 +224,27 @@ def test_reach_error_moves_the_grasp_point_by_the_drawn_error_in_the_eraser_fram
     assert np.all(np.abs(errors) <= np.asarray(half) + 1e-7)
     assert np.all(errors.std(axis=0) > 0)  # drawn per episode on every axis
     np.testing.assert_array_equal(np.asarray(exact["grasp_error"]), np.zeros(3))  # demonstrations: no error
+
+
+def _quat_matrix_f64(q):
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+def test_grasp_height_diagnostic_is_the_fingertip_height_above_the_pad_bottom(task, reset_state):
+    assert np.isnan(float(task.episode_diagnostics(reset_state)["grasp_height"]))  # nothing grasped yet
+    pz, depth = task.cfg.pad_half_size[2], task.robot_cfg.tcp_depth
+    for height in (0.068, 0.054, 0.040):  # the experts' top, middle and bottom grasps, held straight
+        info = dict(reset_state.info, grasp_pos=jnp.array([0.0, 0.0, -depth - (height - pz)]),
+                    grasp_quat=jnp.array([1.0, 0.0, 0.0, 0.0]))
+        got = float(task.episode_diagnostics(reset_state.replace(info=info))["grasp_height"])
+        np.testing.assert_allclose(got, height, atol=1e-6)
+    rng = np.random.default_rng(11)  # a tilted, shifted grasp against a float64 reference
+    pos, quat = rng.normal(0.0, 0.03, 3) + [0.0, 0.0, -0.15], rng.normal(size=4) * [1.0, 0.2, 0.2, 1.0]
+    quat /= np.linalg.norm(quat)
+    info = dict(reset_state.info, grasp_pos=jnp.asarray(pos, jnp.float32), grasp_quat=jnp.asarray(quat, jnp.float32))
+    pad_bottom = pos + _quat_matrix_f64(quat) @ [0.0, 0.0, -pz]
+    got = float(task.episode_diagnostics(reset_state.replace(info=info))["grasp_height"])
+    np.testing.assert_allclose(got, -depth - pad_bottom[2], atol=1e-6)

@@ -300,3 +300,8 @@ class Task:
     def metrics(self, state: State) -> dict:
         """Task metrics of ``state`` (dict of () arrays): score, success flags, progress."""
         return self.task_metrics(state)
+
+    def episode_diagnostics(self, state: State) -> dict:
+        """Per-episode quantities that explain the metrics but are not scores (dict of () float32 arrays,
+        NaN where undefined); none by default. Evaluation reports them per episode, not aggregated."""
+        return {}

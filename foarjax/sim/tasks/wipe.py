@@ -321,6 +321,16 @@ class WipeTask(Task):
                 "success": ((score >= 1.0) & placed & ~state.task["stopped"]).astype(jnp.float32),
                 "max_pad_force": state.task["max_pad_force"].astype(jnp.float32)}
 
+    def episode_diagnostics(self, state: State) -> dict:
+        """``grasp_height`` (m): the fingertip centre's height above the pad's bottom face in the last grasp
+        that closed (the experts grasp at 0.068 top, 0.054 middle, 0.040 bottom); NaN if none closed. It
+        sets how deep a target must go to press the board, which the camera sees only coarsely."""
+        pad_bottom = state.info["grasp_pos"] + quat_to_matrix(state.info["grasp_quat"]) @ jnp.array(
+            [0.0, 0.0, -self.cfg.pad_half_size[2]])
+        height = -self.robot_cfg.tcp_depth - pad_bottom[2]
+        closed = jnp.any(state.info["grasp_pos"] != 0.0)
+        return {"grasp_height": jnp.where(closed, height, jnp.nan).astype(jnp.float32)}
+
     def paint(self, state, hit_points_world, geom_ids, base_rgb):
         c = self.cfg
         data, task_state = state.data, state.task
