@@ -8,7 +8,7 @@
 #   TL=300 bash experiments/gpu_job.sh demos train:foar:auto:aug eval:foar-aug openloop:foar-aug
 #   bash experiments/gpu_job.sh bench_policy_b240 bench_sim
 #
-# stages: demos | train:P[:N|auto][:aug|:noaug] | eval:R | openloop:R | bench_policy_b240 | bench_sim | sim_contact
+# stages: demos | train:P[:N|auto][:aug|:noaug] | eval:R[:on|off|phi1|detect] (rollout --reactive) | openloop:R | bench_policy_b240 | bench_sim | sim_contact
 #   | probe[:P[:steps[:scenes]]] (experiments/localization_probe.py, batch 64; scenes 0 = fresh draws)
 #   (P a policy, R a run name: P, P-aug or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
 # env: RESULTS; LIMIT (s, the job's own budget: later stages get what is left, default 600);
@@ -53,13 +53,13 @@ for st in "$@"; do
         log "train rc=$?"; tail -14 "$R/train_$name.log"; fi
       mkdir -p "$R/$name"; cp "runs/$name/config.json" "runs/$name/metrics.jsonl" "runs/$name/loss.png" "$R/$name/" ;;
     eval)
-      name=wipe-$a
+      name=wipe-$a; mode=${b:-on}; ev=eval; [ "$mode" != on ] && ev=eval-$mode
       python3 -m foarjax.rollout --ckpt "runs/$name" --episodes "${EPS:-200}" --batch "${EPS:-200}" --videos 1 \
-        --out "runs/$name/eval" --quiet > "$R/eval_$name.log" 2>&1
-      log "eval rc=$?"; tail -30 "$R/eval_$name.log"
-      python3 experiments/eval_breakdown.py "runs/$name/eval/metrics.json" --out "runs/$name/eval/breakdown.json" \
-        > "$R/breakdown_$name.md" 2>&1; cat "$R/breakdown_$name.md"
-      mkdir -p "$R/$name/eval"; cp runs/"$name"/eval/*.json runs/"$name"/eval/*.png "$R/$name/eval/" ;;
+        --reactive "$mode" --out "runs/$name/$ev" --quiet > "$R/${ev}_$name.log" 2>&1
+      log "eval rc=$?"; tail -30 "$R/${ev}_$name.log"
+      python3 experiments/eval_breakdown.py "runs/$name/$ev/metrics.json" --out "runs/$name/$ev/breakdown.json" \
+        > "$R/breakdown_${ev}_$name.md" 2>&1; cat "$R/breakdown_${ev}_$name.md"
+      mkdir -p "$R/$name/$ev"; cp runs/"$name"/$ev/*.json runs/"$name"/$ev/*.png "$R/$name/$ev/" ;;
     openloop)
       name=wipe-$a; mkdir -p "$R/$name"
       python3 -m foarjax.openloop --ckpt "runs/$name" --frames "${OL_FRAMES:-256}" --out "$R/$name/openloop.json" \
