@@ -12,7 +12,7 @@
 #   | probe[:P[:steps[:scenes]]] (experiments/localization_probe.py, batch 64; scenes 0 = fresh draws)
 #   (P a policy, R a run name: P, P-aug or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
 # env: RESULTS; LIMIT (s, the job's own budget: later stages get what is left, default 600);
-#   TL (train time limit, s, default 200; a run it cuts short continues with RESUME=1 in a later call on the
+#   EVAL_ARGS (more rollout flags); TL (train time limit, s, default 200; a run it cuts short continues with RESUME=1 in a later call on the
 #   same machine, e.g. RESUME=1 bash experiments/gpu_job.sh train:foar:8145 eval:foar); EPS (eval episodes, 200); OL_FRAMES (256);
 #   SIM_TASKS, SIM_ENVS, SIM_START, SIM_CENVS (bench_sim / sim_contact); BP_LIMIT (bench_policy_b240 cap, s)
 set -u
@@ -55,7 +55,7 @@ for st in "$@"; do
     eval)
       name=wipe-$a; mode=${b:-on}; ev=eval; [ "$mode" != on ] && ev=eval-$mode
       python3 -m foarjax.rollout --ckpt "runs/$name" --episodes "${EPS:-200}" --batch "${EPS:-200}" --videos 1 \
-        --reactive "$mode" --out "runs/$name/$ev" --quiet > "$R/${ev}_$name.log" 2>&1
+        --reactive "$mode" --out "runs/$name/$ev" --quiet ${EVAL_ARGS:-} > "$R/${ev}_$name.log" 2>&1
       log "eval rc=$?"; tail -30 "$R/${ev}_$name.log"
       python3 experiments/eval_breakdown.py "runs/$name/$ev/metrics.json" --out "runs/$name/$ev/breakdown.json" \
         > "$R/breakdown_${ev}_$name.md" 2>&1; cat "$R/breakdown_${ev}_$name.md"
