@@ -11,17 +11,11 @@ import pytest
 from foarjax.data.augment import AugmentConfig
 from foarjax.data.normalize import fixed_norm_stats, unnormalize_actions
 from foarjax.data.pipeline import PipelineConfig, build_observation, make_batch_sampler
+from numpy_reference import quat_to_matrix
 
 H, W, LENGTHS, FT_PER_STEP = 4, 6, (5, 3), 10
 K = np.array([[5.0, 0, 2.5], [0, 5.0, 1.5], [0, 0, 1]])
 NO_AUG = AugmentConfig(spatial=False, color=False)
-
-
-def _quat_to_matrix(q):
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _dataset(seed=0):
@@ -164,7 +158,7 @@ def test_ft_history_rotated_per_sample_and_left_padded(plain):
         current = ft_start + 10 * (frame - (5 if episode else 0))
         index = np.maximum(np.arange(current - 11, current + 1), ft_start)  # repeat the first sample
         wc = host["cam_to_world"][episode][:3, :3].astype(np.float64).T
-        want = np.stack([np.concatenate([wc @ _quat_to_matrix(host["ft_sensor_quat"][j].astype(np.float64)) @ f
+        want = np.stack([np.concatenate([wc @ quat_to_matrix(host["ft_sensor_quat"][j].astype(np.float64)) @ f
                                          for f in (host["ft"][j, :3], host["ft"][j, 3:])]) for j in index]) / scale
         np.testing.assert_allclose(np.asarray(batch["ft"][row]), want, rtol=1e-5, atol=1e-6)
     # frame 6 is episode 1's step 1: its window reaches before the start, so the first rows repeat

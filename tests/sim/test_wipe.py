@@ -15,6 +15,7 @@ from foarjax.sim.camera import CameraConfig
 from foarjax.sim.robot import ctrl_from_target
 from foarjax.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix
 from foarjax.sim.tasks.base import State, hold_if_stopped, latch_protective_stop, protective_stop_fields
+from numpy_reference import quat_to_matrix as quat_to_matrix_f64
 
 TINY_CAMERA = CameraConfig(width=8, height=6)
 
@@ -226,13 +227,6 @@ def test_reach_error_moves_the_grasp_point_by_the_drawn_error_in_the_eraser_fram
     np.testing.assert_array_equal(np.asarray(exact["grasp_error"]), np.zeros(3))  # demonstrations: no error
 
 
-def _quat_matrix_f64(q):
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
 def test_grasp_height_diagnostic_is_the_fingertip_height_above_the_pad_bottom(task, reset_state):
     assert np.isnan(float(task.episode_diagnostics(reset_state)["grasp_height"]))  # nothing grasped yet
     pz, depth = task.cfg.pad_half_size[2], task.robot_cfg.tcp_depth
@@ -245,6 +239,6 @@ def test_grasp_height_diagnostic_is_the_fingertip_height_above_the_pad_bottom(ta
     pos, quat = rng.normal(0.0, 0.03, 3) + [0.0, 0.0, -0.15], rng.normal(size=4) * [1.0, 0.2, 0.2, 1.0]
     quat /= np.linalg.norm(quat)
     info = dict(reset_state.info, grasp_pos=jnp.asarray(pos, jnp.float32), grasp_quat=jnp.asarray(quat, jnp.float32))
-    pad_bottom = pos + _quat_matrix_f64(quat) @ [0.0, 0.0, -pz]
+    pad_bottom = pos + quat_to_matrix_f64(quat) @ [0.0, 0.0, -pz]
     got = float(task.episode_diagnostics(reset_state.replace(info=info))["grasp_height"])
     np.testing.assert_allclose(got, -depth - pad_bottom[2], atol=1e-6)

@@ -281,8 +281,7 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     pad_reach = jnp.hypot(c.pad_half_size[0], c.pad_half_size[1]) * jnp.linalg.norm(normal[:2])
     lift_from = es["lift_from"]
     plane_z = board_top[2] - normal[:2] @ (lift_from[:2] - board_top[:2]) / normal[2]
-    believed_pad_below_tcp = -task.robot_cfg.tcp_depth - (believed_pos + believed_rot @ jnp.array(
-        [0.0, 0.0, -c.pad_half_size[2]]))[2]
+    believed_pad_below_tcp = task.tcp_height_above_pad(believed_pos, believed_rot)
     carry_pad_z = plane_z + (cfg.board_clearance + pad_reach) / normal[2]
     lift = jnp.maximum(es["lift_min"], carry_pad_z + believed_pad_below_tcp - lift_from[2])
     tcp_press, _ = _tcp_for_pad(task, pad_on_board(path_xy, es["depth"]), wipe_rot, believed_pos, believed_rot)

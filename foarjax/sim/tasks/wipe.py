@@ -321,13 +321,17 @@ class WipeTask(Task):
                 "success": ((score >= 1.0) & placed & ~state.task["stopped"]).astype(jnp.float32),
                 "max_pad_force": state.task["max_pad_force"].astype(jnp.float32)}
 
+    def tcp_height_above_pad(self, grasp_pos: jnp.ndarray, grasp_rot: jnp.ndarray) -> jnp.ndarray:
+        """() m: the TCP (fingertip centre) above the pad's bottom face along the gripper's z axis, for the
+        gripper->eraser pose ``grasp_pos`` (3,) m, ``grasp_rot`` (3, 3) in the gripper frame."""
+        pad_bottom = grasp_pos + grasp_rot @ jnp.array([0.0, 0.0, -self.cfg.pad_half_size[2]])
+        return -self.robot_cfg.tcp_depth - pad_bottom[2]
+
     def episode_diagnostics(self, state: State) -> dict:
-        """``grasp_height`` (m): the fingertip centre's height above the pad's bottom face in the last grasp
-        that closed (the experts grasp at 0.068 top, 0.054 middle, 0.040 bottom); NaN if none closed. It
-        sets how deep a target must go to press the board, which the camera sees only coarsely."""
-        pad_bottom = state.info["grasp_pos"] + quat_to_matrix(state.info["grasp_quat"]) @ jnp.array(
-            [0.0, 0.0, -self.cfg.pad_half_size[2]])
-        height = -self.robot_cfg.tcp_depth - pad_bottom[2]
+        """``grasp_height`` (m): ``tcp_height_above_pad`` of the last grasp that closed (the experts grasp
+        at 0.068 top, 0.054 middle, 0.040 bottom); NaN if none closed. It sets how deep a target must go
+        to press the board, which the camera sees only coarsely."""
+        height = self.tcp_height_above_pad(state.info["grasp_pos"], quat_to_matrix(state.info["grasp_quat"]))
         closed = jnp.any(state.info["grasp_pos"] != 0.0)
         return {"grasp_height": jnp.where(closed, height, jnp.nan).astype(jnp.float32)}
 
