@@ -242,3 +242,29 @@ def test_grasp_height_diagnostic_is_the_fingertip_height_above_the_pad_bottom(ta
     pad_bottom = pos + quat_to_matrix_f64(quat) @ [0.0, 0.0, -pz]
     got = float(task.episode_diagnostics(reset_state.replace(info=info))["grasp_height"])
     np.testing.assert_allclose(got, -depth - pad_bottom[2], atol=1e-6)
+
+
+@pytest.mark.slow  # 120 control steps of the wipe expert for 3 episodes (~30 s on 2 CPU cores)
+def test_grasp_height_diagnostic_reads_back_the_experts_planned_grasp_in_simulation(task):
+    from foarjax.sim.experts import wipe as wipe_expert
+
+    cfg = wipe_expert.ExpertConfig()
+
+    def reach_and_grasp(key):
+        reset_key, expert_key = jax.random.split(key)
+        state = task.reset(reset_key)
+        expert_state = wipe_expert.init_expert(expert_key, task, state, cfg)
+
+        def step(carry, _):
+            state, expert_state = carry
+            action, expert_state, _ = wipe_expert.expert_action(task, expert_state, state, cfg)
+            return (task.step(state, action), expert_state), None
+
+        (state, expert_state), _ = jax.lax.scan(step, (state, expert_state), None, length=120)
+        return (task.episode_diagnostics(state)["grasp_height"], expert_state["grasp_height"],
+                expert_state["grasp_kind"], state.task["grasped_once"])
+
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.array([0, 1, 4]))  # a middle, a bottom and a top grasp
+    measured, planned, kind, grasped = (np.asarray(x) for x in jax.jit(jax.vmap(reach_and_grasp))(keys))
+    assert sorted(kind.tolist()) == [0, 1, 2] and grasped.all()
+    np.testing.assert_allclose(measured, planned, atol=1e-3)  # the closed grasp is where the expert aimed
