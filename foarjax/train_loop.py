@@ -3,9 +3,9 @@
     cfgs = resolve_configs(RunConfig(task="peel"), overrides=["train.lr=1e-4"])
     summary = train(cfgs)            # -> runs/<name>/{config.json, checkpoints/, metrics.jsonl, loss.png}
 
-Per step there are two dispatches and no host round trip: the device-side batch sampler (jitted with a
-batch-sharded output over the data mesh, its key ``fold_in(data_key, state.step)``) and the sharded train
-step. The RNG lives in the ``TrainState``, so a run resumed from a checkpoint continues bit for bit.
+Per step there are two dispatches and no host round trip (``foarjax.train_inputs``): the device-side batch
+sampler (jitted with a batch-sharded output over the data mesh, its key ``fold_in(data_key, state.step)``) and
+the sharded train step. The RNG lives in the ``TrainState``, so a run resumed from a checkpoint continues bit for bit.
 Metrics are fetched only every ``log_every`` steps.
 """
 
@@ -31,11 +31,10 @@ from foarjax.policy import PolicyConfig, policy_preset
 from foarjax.train_report import (check_empty_clouds, check_sparse_capacity, plot_losses, read_metrics,  # noqa: F401
                                   schedule_forecast_note, summary_table)
 from foarjax.train_fit import fit_schedule, loop_rate, refit_schedule, refit_step
-from foarjax.train_step import (TrainConfig, TrainState, init_train_state, init_train_state_on_host, make_train_step,
-                                schedule_array)
+from foarjax.train_inputs import make_loop_functions
+from foarjax.train_step import TrainConfig, TrainState, init_train_state, init_train_state_on_host, schedule_array
 
 DATA_ROOT = "data"
-DATA_KEY_SALT = 0x5EED  # the batch sampler's key stream is independent of the model's
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,22 +214,6 @@ def run_config_dict(cfgs: RunConfigs, *, norm_stats: dict, dataset, dataset_path
     }
 
 
-def make_sampler_step(sampler, mesh, batch_size: int, data_key: jax.Array):
-    """-> (jitted ``(data, step) -> batch`` with the batch split over the mesh, ``data`` replicated on it).
-
-    The dataset stays an argument of the compiled program (not a constant baked into it).
-    """
-    sample = sampler.sample.func  # the pipeline's jitted ``(data, key, batch_size) -> (batch, metrics)``
-
-    def sample_batch(data, step):
-        batch, _ = sample(data, jax.random.fold_in(data_key, step), batch_size)
-        return batch
-
-    step_fn = jax.jit(sample_batch, in_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
-                      out_shardings=parallel.batch_sharded(mesh))
-    return step_fn, parallel.put_replicated(sampler.sample.args[0], mesh)
-
-
 def _checkpoint_trees(state: TrainState) -> dict:
     return dict(params=state.params, state=state.model_state, opt_state=state.opt_state, rng=state.rng,
                 extra={"ema_params": state.ema_params})
@@ -273,8 +256,7 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     from tqdm import tqdm
 
     from foarjax import policy as policy_lib
-    from foarjax.data import load_to_device, open_dataset
-    from foarjax.data.pipeline import make_batch_sampler
+    from foarjax.data import open_dataset
 
     start_time = time.perf_counter()
     run_cfg = cfgs.run
@@ -312,18 +294,9 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     artifacts.write_run_config(run_dir, config)  # on resume only the run section (e.g. steps) can change
     artifacts.write_latest(run_dir)
 
-    fields = [f for f in dataset.fields if f in ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat",
-                                                 "intrinsics", "cam_to_world")]
     phase("open_s")
-    device_data = load_to_device(dataset, fields)
-    phase("upload_s")
-    sampler = make_batch_sampler(device_data, cfgs.pipeline, norm_stats)
-    sample_batch, sampler_data = make_sampler_step(
-        sampler, mesh, cfgs.train.batch_size, jax.random.fold_in(jax.random.PRNGKey(cfgs.train.seed), DATA_KEY_SALT))
-    # The schedule's length is an argument, so that fitting it (train_fit) needs no second compilation.
-    train_step = parallel.shard_train_step(make_train_step(policy, cfgs.policy, cfgs.train), mesh, replicated_args=1)
-    schedule = parallel.put_replicated(schedule_array(cfgs.train), mesh)
-    phase("tables_s")  # the sampler's per-dataset tables: F/T in the camera frame, labels
+    sample_batch, sampler_data, train_step, schedule = make_loop_functions(cfgs, policy, dataset, norm_stats, mesh,
+                                                                           phase=phase)
 
     if resume and list_checkpoints(paths.checkpoints):
         # Only the shapes of a fresh state are needed to check the checkpoint: nothing is initialized.

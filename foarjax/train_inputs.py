@@ -1,0 +1,52 @@
+"""The training loop's compiled pieces: the device-side batch sampler and the sharded train step.
+
+    sample_batch, sampler_data, train_step, schedule = make_loop_functions(cfgs, policy, dataset, norm_stats, mesh)
+    state, metrics = train_step(state, sample_batch(sampler_data, state.step), schedule)   # one step
+
+Per step there are two dispatches and no host round trip. ``cfgs`` is a ``train_loop.RunConfigs``.
+"""
+
+from __future__ import annotations
+
+import jax
+
+from foarjax import parallel
+from foarjax.train_step import make_train_step, schedule_array
+
+DATA_KEY_SALT = 0x5EED  # the batch sampler's key stream is independent of the model's
+LOOP_FIELDS = ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat", "intrinsics", "cam_to_world")
+
+
+def make_sampler_step(sampler, mesh, batch_size: int, data_key: jax.Array):
+    """-> (jitted ``(data, step) -> batch`` with the batch split over the mesh, ``data`` replicated on it).
+
+    The dataset stays an argument of the compiled program (not a constant baked into it).
+    """
+    sample = sampler.sample.func  # the pipeline's jitted ``(data, key, batch_size) -> (batch, metrics)``
+
+    def sample_batch(data, step):
+        batch, _ = sample(data, jax.random.fold_in(data_key, step), batch_size)
+        return batch
+
+    step_fn = jax.jit(sample_batch, in_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
+                      out_shardings=parallel.batch_sharded(mesh))
+    return step_fn, parallel.put_replicated(sampler.sample.args[0], mesh)
+
+
+def make_loop_functions(cfgs, policy, dataset, norm_stats: dict, mesh, *, phase=lambda name: None):
+    """The loop's compiled pieces: ``(sample_batch, sampler_data, train_step, schedule)``; ``train_step(state,
+    sample_batch(sampler_data, state.step), schedule)`` is one step. ``phase`` is told "upload_s" (dataset on the
+    device) and "tables_s" (the sampler's per-dataset tables: F/T in the camera frame, labels)."""
+    from foarjax.data import load_to_device
+    from foarjax.data.pipeline import make_batch_sampler
+
+    device_data = load_to_device(dataset, [f for f in dataset.fields if f in LOOP_FIELDS])
+    phase("upload_s")
+    sampler = make_batch_sampler(device_data, cfgs.pipeline, norm_stats)
+    sample_batch, sampler_data = make_sampler_step(
+        sampler, mesh, cfgs.train.batch_size, jax.random.fold_in(jax.random.PRNGKey(cfgs.train.seed), DATA_KEY_SALT))
+    # The schedule's length is an argument, so that fitting it (train_fit) needs no second compilation.
+    train_step = parallel.shard_train_step(make_train_step(policy, cfgs.policy, cfgs.train), mesh, replicated_args=1)
+    schedule = parallel.put_replicated(schedule_array(cfgs.train), mesh)
+    phase("tables_s")
+    return sample_batch, sampler_data, train_step, schedule
