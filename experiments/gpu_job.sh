@@ -9,6 +9,7 @@
 #   bash experiments/gpu_job.sh bench_policy_b240 bench_sim
 #
 # stages: demos | train:P[:N|auto][:aug|:noaug] | eval:R[:on|off|phi1|detect] (rollout --reactive) | openloop:R | bench_policy_b240 | bench_sim | sim_contact
+#   | loop_rate[:P] (experiments/bench/train_loop_rate.py on data/wipe: sampler, step and wait patterns apart)
 #   | probe[:P[:steps[:scenes]]] (experiments/localization_probe.py, batch 64; scenes 0 = fresh draws)
 #   (P a policy, R a run name: P, P-aug or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
 # env: RESULTS; LIMIT (s, the job's own budget: later stages get what is left, default 600);
@@ -79,6 +80,11 @@ for st in "$@"; do
         --envs "${SIM_CENVS:-8192}" --steps 10 --reps 2 --render off --start-step "${SIM_START:-60}" \
         --threads "$(nproc)" --out "$R/sim_contact.json" > "$R/sim_contact.log" 2>&1
       log "sim_contact rc=$?"; tail -20 "$R/sim_contact.log" ;;
+    loop_rate)
+      P=${a:-foar}
+      timeout $(( $(left) - 10 )) python3 experiments/bench/train_loop_rate.py --data data/wipe --policy "$P" \
+        --steps 200 --out "$R/loop_rate_$P.json" > "$R/loop_rate_$P.log" 2>&1
+      log "loop_rate rc=$?"; tail -9 "$R/loop_rate_$P.log" ;;
     probe)
       P=${a:-rise}; N=${b:-4000}; S=${c:-50}
       timeout $(( $(left) - 10 )) python3 experiments/localization_probe.py --policy "$P" --preset small --steps "$N" \
