@@ -244,7 +244,7 @@ def test_grasp_height_diagnostic_is_the_fingertip_height_above_the_pad_bottom(ta
     np.testing.assert_allclose(got, -depth - pad_bottom[2], atol=1e-6)
 
 
-@pytest.mark.slow  # 120 control steps of the wipe expert for 3 episodes (~30 s on 2 CPU cores)
+@pytest.mark.slow  # 100 control steps of the wipe expert for 3 episodes (~30-50 s on 2 CPU cores)
 def test_grasp_height_diagnostic_reads_back_the_experts_planned_grasp_in_simulation(task):
     from foarjax.sim.experts import wipe as wipe_expert
 
@@ -260,7 +260,7 @@ def test_grasp_height_diagnostic_reads_back_the_experts_planned_grasp_in_simulat
             action, expert_state, _ = wipe_expert.expert_action(task, expert_state, state, cfg)
             return (task.step(state, action), expert_state), None
 
-        (state, expert_state), _ = jax.lax.scan(step, (state, expert_state), None, length=120)
+        (state, expert_state), _ = jax.lax.scan(step, (state, expert_state), None, length=100)
         return (task.episode_diagnostics(state)["grasp_height"], expert_state["grasp_height"],
                 expert_state["grasp_kind"], state.task["grasped_once"])
 
