@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from foarjax.sim.tasks import chop
+from expert_episode import expert_episode_fn, phase_and_progress
 
 CFG = chop.ChopProgressConfig(num_bins=20, pepper_half_length=0.05, pepper_radius=0.015,
                               blade_half_thickness=0.0026, blade_half_length=0.04, board_reach_tol=0.002,
@@ -119,22 +120,9 @@ def chop_run():
     middle = _find_seed(expert, cfg, 1, 0.001)
     top = _find_seed(expert, cfg, 0, 0.004)
 
-    def episode(key):
-        reset_key, expert_key = jax.random.split(key)
-        state = task.reset(reset_key)
-        es = expert.init_expert(expert_key, task, state, cfg)
-
-        def body(carry, _):
-            state, es = carry
-            action, es, phase = expert.expert_action(task, es, state, cfg)
-            state = task.step(state, action)
-            return (state, es), (phase, state.metrics["progress"], action)
-
-        (state, es), trace = jax.lax.scan(body, (state, es), None, length=STEPS)
-        return state, es, trace
-
+    episode = expert_episode_fn(task, expert, cfg, STEPS, phase_and_progress)
     keys = jnp.stack([jax.random.PRNGKey(middle), jax.random.PRNGKey(middle), jax.random.PRNGKey(top)])
-    state, es, (phase, progress, action) = jax.jit(jax.vmap(episode))(keys)
+    state, es, (phase, progress) = jax.jit(jax.vmap(episode))(keys)
     return task, state, es, np.asarray(phase), np.asarray(progress)
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from foarjax.sim.tasks import peel
+from expert_episode import expert_episode_fn, phase_and_progress
 
 CFG = peel.PeelProgressConfig(num_cells=10, cucumber_half_length=0.05, force_min=2.0, force_max=10.0,
                               min_speed=0.01, blade_half_thickness=0.001, max_lateral=0.01)
@@ -98,21 +99,7 @@ STEPS = 130
 
 
 def _rollout_fn(task, expert, cfg):
-    def episode(key):
-        reset_key, expert_key = jax.random.split(key)
-        state = task.reset(reset_key)
-        es = expert.init_expert(expert_key, task, state, cfg)
-
-        def body(carry, _):
-            state, es = carry
-            action, es, phase = expert.expert_action(task, es, state, cfg)
-            state = task.step(state, action)
-            return (state, es), (phase, state.metrics["progress"])
-
-        (state, es), trace = jax.lax.scan(body, (state, es), None, length=STEPS)
-        return state, es, trace
-
-    return jax.jit(jax.vmap(episode))
+    return jax.jit(jax.vmap(expert_episode_fn(task, expert, cfg, STEPS, phase_and_progress)))
 
 
 @pytest.fixture(scope="module")

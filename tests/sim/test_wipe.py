@@ -15,6 +15,7 @@ from foarjax.sim.camera import CameraConfig
 from foarjax.sim.robot import ctrl_from_target
 from foarjax.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix
 from foarjax.sim.tasks.base import State, hold_if_stopped, latch_protective_stop, protective_stop_fields
+from expert_episode import expert_episode_fn
 from numpy_reference import quat_to_matrix as quat_to_matrix_f64
 
 TINY_CAMERA = CameraConfig(width=8, height=6)
@@ -248,19 +249,10 @@ def test_grasp_height_diagnostic_is_the_fingertip_height_above_the_pad_bottom(ta
 def test_grasp_height_diagnostic_reads_back_the_experts_planned_grasp_in_simulation(task):
     from foarjax.sim.experts import wipe as wipe_expert
 
-    cfg = wipe_expert.ExpertConfig()
+    episode = expert_episode_fn(task, wipe_expert, wipe_expert.ExpertConfig(), 100)
 
     def reach_and_grasp(key):
-        reset_key, expert_key = jax.random.split(key)
-        state = task.reset(reset_key)
-        expert_state = wipe_expert.init_expert(expert_key, task, state, cfg)
-
-        def step(carry, _):
-            state, expert_state = carry
-            action, expert_state, _ = wipe_expert.expert_action(task, expert_state, state, cfg)
-            return (task.step(state, action), expert_state), None
-
-        (state, expert_state), _ = jax.lax.scan(step, (state, expert_state), None, length=100)
+        state, expert_state, _ = episode(key)
         return (task.episode_diagnostics(state)["grasp_height"], expert_state["grasp_height"],
                 expert_state["grasp_kind"], state.task["grasped_once"])
 
