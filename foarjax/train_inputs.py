@@ -33,6 +33,11 @@ def make_sampler_step(sampler, mesh, batch_size: int, data_key: jax.Array):
     return step_fn, parallel.put_replicated(sampler.sample.args[0], mesh)
 
 
+def schedule_on_mesh(train_cfg, mesh) -> jax.Array:
+    """The train step's schedule argument (``train_step.schedule_array``), replicated on ``mesh``."""
+    return parallel.put_replicated(schedule_array(train_cfg), mesh)
+
+
 def make_loop_functions(cfgs, policy, dataset, norm_stats: dict, mesh, *, phase=lambda name: None):
     """The loop's compiled pieces: ``(sample_batch, sampler_data, train_step, schedule)``; ``train_step(state,
     sample_batch(sampler_data, state.step), schedule)`` is one step. ``phase`` is told "upload_s" (dataset on the
@@ -47,6 +52,5 @@ def make_loop_functions(cfgs, policy, dataset, norm_stats: dict, mesh, *, phase=
         sampler, mesh, cfgs.train.batch_size, jax.random.fold_in(jax.random.PRNGKey(cfgs.train.seed), DATA_KEY_SALT))
     # The schedule's length is an argument, so that fitting it (train_fit) needs no second compilation.
     train_step = parallel.shard_train_step(make_train_step(policy, cfgs.policy, cfgs.train), mesh, replicated_args=1)
-    schedule = parallel.put_replicated(schedule_array(cfgs.train), mesh)
     phase("tables_s")
-    return sample_batch, sampler_data, train_step, schedule
+    return sample_batch, sampler_data, train_step, schedule_on_mesh(cfgs.train, mesh)

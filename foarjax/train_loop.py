@@ -31,8 +31,8 @@ from foarjax.policy import PolicyConfig, policy_preset
 from foarjax.train_report import (check_empty_clouds, check_sparse_capacity, plot_losses, read_metrics,  # noqa: F401
                                   schedule_forecast_note, summary_table)
 from foarjax.train_fit import fit_schedule, loop_rate, refit_schedule, refit_step
-from foarjax.train_inputs import make_loop_functions
-from foarjax.train_step import TrainConfig, TrainState, init_train_state, init_train_state_on_host, schedule_array
+from foarjax.train_inputs import make_loop_functions, schedule_on_mesh
+from foarjax.train_step import TrainConfig, TrainState, init_train_state, init_train_state_on_host
 
 DATA_ROOT = "data"
 
@@ -235,7 +235,7 @@ def restore_train_state(run_dir: str, like: TrainState) -> TrainState:
 
 def _apply_schedule(cfgs: RunConfigs, mesh, run_dir: str, norm_stats, dataset, dataset_path: str, bar):
     """After a (re)fit: the run config, the schedule argument on the mesh and config.json (rewritten)."""
-    schedule = parallel.put_replicated(schedule_array(cfgs.train), mesh)
+    schedule = schedule_on_mesh(cfgs.train, mesh)
     config = run_config_dict(cfgs, norm_stats=norm_stats, dataset=dataset, dataset_path=dataset_path)
     artifacts.write_run_config(run_dir, config)
     bar.total = cfgs.run.steps

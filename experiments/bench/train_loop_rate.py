@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     result = measure(args)
     print(f"{args.policy} {args.preset}, batch {args.batch}, {result['device']}: first step "
           f"{result['first_step_s']:.1f} s (compilation)")
-    print(f"| what | steps/s | ms/step | samples/s |\n|---|---|---|---|")
+    print("| what | steps/s | ms/step | samples/s |\n|---|---|---|---|")
     for row in result["rows"]:
         print(f"| {row['what']} | {row['steps_per_s']:.1f} | {row['ms_per_step']:.2f} | {row['samples_per_s']:.0f} |")
     write_json_atomic(args.out, result)
