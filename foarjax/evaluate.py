@@ -9,7 +9,9 @@ One compiled loop per batch shape: a ``lax.scan`` over control steps (10 Hz), as
 chunks of steps (``EvalConfig.steps_per_call``), whose body works on all environments at once (``vmap``
 of the task). At every ``inference_every``-th step a ``lax.cond`` on the scalar step counter renders
 RGB-D, builds the observation, samples the policy and feeds Algorithm 1 (``foarjax.control.on_inference``);
-the other steps skip all of that. Every step pops the ensemble
+the other steps skip all of that. A state-observation policy (``policy_cfg.obs == "state"``) renders
+nothing: its observation is ``task.observe_state`` with the F/T history, and no video frames are kept.
+Every step pops the ensemble
 buffers (``control_tick``), holds the previous target where no chunk covers the step, runs 50 MJX
 physics substeps (``task.step``) and pushes the 10 new F/T samples into the history ring.
 
@@ -34,7 +36,7 @@ import numpy as np
 from foarjax.chunked_loop import ChunkedLoop
 from foarjax.control import Controller, ReactiveConfig, control_tick, init_controller, on_inference, should_infer
 from foarjax.data.normalize import unnormalize_actions
-from foarjax.data.pipeline import build_observation, ft_to_camera
+from foarjax.data.pipeline import build_observation, build_state_observation, ft_to_camera
 from foarjax.sim.camera import camera_intrinsics, camera_to_world
 from foarjax.sim.rollout import camera_target_to_world, world_target_to_camera
 
@@ -216,13 +218,20 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
         reading, bad = fill_nonfinite(jax.vmap(task.ft_reading)(states), previous)
         return reading, ft_to_camera(reading, states.ft_quat, cam_to_world), bad
 
-    def infer(carry: LoopCarry, t, weights, render_keys, policy_key):
+    def observe(carry: LoopCarry, t, render_keys, key_obs):
+        """The policy's observation and the RGB frame (None for state observations: nothing is rendered)."""
+        if policy_cfg.obs == "state":
+            return build_state_observation(jax.vmap(task.observe_state)(carry.states), carry.ft_history,
+                                           norm_stats), None
         batch = carry.phi_pred.shape[0]
         rgb, depth = jax.vmap(task.render)(carry.states, jax.vmap(lambda k: jax.random.fold_in(k, t))(render_keys))
+        return build_observation(rgb, depth, jnp.broadcast_to(intrinsics, (batch, 3, 3)),
+                                 jnp.broadcast_to(cam_to_world, (batch, 4, 4)), carry.ft_history, pipeline_cfg,
+                                 norm_stats, key_obs), rgb
+
+    def infer(carry: LoopCarry, t, weights, render_keys, policy_key):
         key_obs, key_sample = jax.random.split(jax.random.fold_in(policy_key, t))
-        obs = build_observation(rgb, depth, jnp.broadcast_to(intrinsics, (batch, 3, 3)),
-                                jnp.broadcast_to(cam_to_world, (batch, 4, 4)), carry.ft_history, pipeline_cfg,
-                                norm_stats, key_obs)
+        obs, rgb = observe(carry, t, render_keys, key_obs)
         phi, chunk = sample(weights[0], weights[1], obs, key_sample)
         chunk = chunk_to_world(chunk.astype(jnp.float32), norm_stats, cam_to_world)
         phi = phi.astype(jnp.float32)
@@ -231,7 +240,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
         ctrl = on_inference(carry.ctrl, jnp.where(usable, phi, 0.0), jnp.where(usable[:, None, None], chunk, 0.0),
                             latest[:, :3], latest[:, 3:], tcp_pos(carry.states), mask=usable)
         frames = carry.frames
-        if frames.shape[1] > 0:
+        if frames.shape[1] > 0 and rgb is not None:
             frames = frames.at[t // every].set(rgb[:frames.shape[1]])
         return carry._replace(ctrl=ctrl, phi_pred=jnp.where(usable, phi, carry.phi_pred),
                               action_fault=carry.action_fault | ~usable, frames=frames,
@@ -267,7 +276,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
         zero = jnp.zeros((batch, 6), jnp.float32)
         reading, ft_camera, bad = read_camera_ft(states, zero)
         tare = jnp.mean(reading, axis=1) if eval_cfg.tare_thresholds else zero
-        videos = min(eval_cfg.video_episodes, batch)
+        videos = min(eval_cfg.video_episodes, batch) if policy_cfg.obs != "state" else 0
         carry = LoopCarry(
             states=states, ctrl=init_controller(reactive, batch), ft_history=init_ft_history(ft_camera, history_len),
             ft_last=reading[:, -1], ft_tare=tare, phi_pred=jnp.zeros((batch,), jnp.float32), ft_fault=bad,

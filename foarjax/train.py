@@ -5,6 +5,7 @@
     python -m foarjax.train --task wipe --steps auto --time-limit 3600   # schedule fitted to one hour
     python -m foarjax.train --out runs/wipe-rise --resume                # continue from the newest checkpoint
     python -m foarjax.train --policy foar --preset paper --dry-run       # parameter counts, no data
+    python -m foarjax.train --task wipe --preset state --num-demos 50 --time-limit 3600   # state obs, CPU
 
 Without a dataset at ``--data`` (default ``data/<task>``) a small one is generated first. The run folder
 (``runs/<task>-<policy>-<preset>-<time>`` by default) gets ``config.json``, ``checkpoints/``,
@@ -23,14 +24,20 @@ import sys
 from foarjax import _xla_env
 
 
-def parameter_counts(policy_name: str, preset: str, overrides: list[str] | tuple[str, ...] = ()) -> dict:
-    """{"policy", "preset", "params_total", "params_by_module", "config"} without allocating any array."""
+def parameter_counts(policy_name: str, preset: str, overrides: list[str] | tuple[str, ...] = (), *,
+                     task: str = "peel") -> dict:
+    """{"policy", "preset", "params_total", "params_by_module", "config"} without allocating any array
+    (a state-observation config takes ``task``'s state size)."""
+    import dataclasses
+
     import jax
 
-    from foarjax import policy
+    from foarjax import policy, sim
     from foarjax.config import apply_overrides, to_dict
 
     cfg = apply_overrides(policy.policy_preset(preset, policy_name), list(overrides))
+    if cfg.obs == "state" and cfg.state_dim == 0:
+        cfg = dataclasses.replace(cfg, state_dim=sim.make(task).state_dim)
     params, _ = jax.eval_shape(lambda key: policy.get(policy_name).init(key, cfg), jax.random.PRNGKey(0))
     by_module = {name: sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(sub))
                  for name, sub in sorted(params.items())}
@@ -46,7 +53,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--task", default=None, help="wipe, wipe_general, peel or chop (default peel)")
     parser.add_argument("--policy", default=None, help="foar (default), rise, force_token, force_concat, "
                                                          "foar_3dcls, foar_mlp, foar_detect or dp")
-    parser.add_argument("--preset", default=None, help="network sizes: paper, small (default), tiny")
+    parser.add_argument("--preset", default=None,
+                        help="network sizes: paper, small (default), tiny, state (state observations on a CPU)")
+    parser.add_argument("--obs", default=None, choices=("pointcloud", "state"),
+                        help="observations: pointcloud (the paper) or state (privileged scene state, no camera); "
+                             "default: the preset's")
     parser.add_argument("--steps", type=_steps_value, default=None,
                         help="training steps (default 150), or 'auto' with --time-limit: the schedule's length "
                              "fitted to the time limit at the measured step rate")
@@ -102,7 +113,7 @@ def run_changes(args: argparse.Namespace) -> dict:
     flags = {"task": args.task, "policy": args.policy, "preset": args.preset, "steps": args.steps,
              "data_dir": args.data, "num_demos": args.num_demos, "out_dir": args.out,
              "ckpt_every": args.ckpt_every, "ckpt_min_s": args.ckpt_min_s, "log_every": args.log_every,
-             "seed": args.seed,
+             "seed": args.seed, "obs": args.obs,
              "time_limit_s": args.time_limit}
     if args.steps == "auto":
         flags.update(steps=AUTO_STEPS_CAP, fit_steps=True)
@@ -116,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             defaults = train_loop_defaults()
             report = parameter_counts(args.policy or defaults.policy, args.preset or defaults.preset,
-                                      args.policy_overrides)
+                                      args.policy_overrides, task=args.task or defaults.task)
         except ValueError as err:
             print(f"foarjax.train: {err}", file=sys.stderr)
             return 2

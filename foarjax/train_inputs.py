@@ -15,6 +15,7 @@ from foarjax.train_step import make_train_step, schedule_array
 
 DATA_KEY_SALT = 0x5EED  # the batch sampler's key stream is independent of the model's
 LOOP_FIELDS = ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat", "intrinsics", "cam_to_world")
+STATE_LOOP_FIELDS = ("state", "action", "ft", "ft_time", "ft_sensor_quat", "cam_to_world")
 
 
 def make_sampler_step(sampler, mesh, batch_size: int, data_key: jax.Array):
@@ -45,7 +46,8 @@ def make_loop_functions(cfgs, policy, dataset, norm_stats: dict, mesh, *, phase=
     from foarjax.data import load_to_device
     from foarjax.data.pipeline import make_batch_sampler
 
-    device_data = load_to_device(dataset, [f for f in dataset.fields if f in LOOP_FIELDS])
+    wanted = STATE_LOOP_FIELDS if cfgs.pipeline.obs == "state" else LOOP_FIELDS
+    device_data = load_to_device(dataset, [f for f in dataset.fields if f in wanted])
     phase("upload_s")
     sampler = make_batch_sampler(device_data, cfgs.pipeline, norm_stats)
     sample_batch, sampler_data = make_sampler_step(

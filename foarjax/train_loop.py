@@ -52,7 +52,9 @@ class RunConfig:
     time_limit_s: wall-clock budget of the training loop (setup excluded); when a metric line finds it
     spent, the run checkpoints and stops early (``--resume`` continues it to ``steps``). fit_steps: with
     a time limit, measure the step rate after the first step and shorten the schedule to the steps that
-    fit (at most ``steps``; ``foarjax.train_fit``, the CLI's ``--steps auto``).
+    fit (at most ``steps``; ``foarjax.train_fit``, the CLI's ``--steps auto``). obs: the observation mode
+    ("pointcloud" or "state"; None: the preset's), for the policy and the pipeline alike; a state run
+    generates its demonstrations without rendering.
 
     The defaults are the CPU-sized run of ``python -m foarjax.train --task peel``: 8 generated demos and
     150 steps of the small preset at batch 8 (about 1.5-2 s per step on a 2-core CPU).
@@ -74,6 +76,7 @@ class RunConfig:
     out_dir: str | None = None
     time_limit_s: float | None = None
     fit_steps: bool = False
+    obs: str | None = None
 
     def __post_init__(self):
         for name in ("steps", "ckpt_every", "keep_last", "log_every", "num_demos"):
@@ -100,7 +103,7 @@ class RunConfigs:
 def default_pipeline(policy_cfg: PolicyConfig) -> PipelineConfig:
     """The batch pipeline whose sizes and contact thresholds match the policy."""
     return PipelineConfig(image_size=policy_cfg.image_size, ft_history=policy_cfg.ft_history,
-                          horizon=policy_cfg.action_horizon,
+                          horizon=policy_cfg.action_horizon, obs=policy_cfg.obs,
                           contact_force_threshold=policy_cfg.contact_force_threshold,
                           contact_torque_threshold=policy_cfg.contact_torque_threshold)
 
@@ -112,6 +115,8 @@ def resolve_configs(run_cfg: RunConfig, overrides: list[str] | tuple[str, ...] =
     if run_cfg.task not in sim.TASK_NAMES:
         raise ValueError(f"unknown task {run_cfg.task!r}; known: {list(sim.TASK_NAMES)}")
     policy_cfg = policy_preset(run_cfg.preset, run_cfg.policy)
+    if run_cfg.obs is not None:
+        policy_cfg = dataclasses.replace(policy_cfg, obs=run_cfg.obs)
     train_cfg = TrainConfig(total_steps=run_cfg.steps, warmup_steps=min(2000, max(1, run_cfg.steps // 10)),
                             seed=run_cfg.seed, **_preset_batch(run_cfg.preset))
     cfgs = RunConfigs(run=run_cfg, policy=policy_cfg, train=train_cfg, pipeline=default_pipeline(policy_cfg))
@@ -119,6 +124,9 @@ def resolve_configs(run_cfg: RunConfig, overrides: list[str] | tuple[str, ...] =
     if cfgs.policy.name != cfgs.run.policy:
         raise ValueError(f"policy.name={cfgs.policy.name!r} contradicts run.policy={cfgs.run.policy!r}; set "
                          "--policy instead")
+    if cfgs.policy.obs == "state" and cfgs.policy.state_dim == 0:
+        state_dim = sim.make(run_cfg.task).state_dim
+        cfgs = dataclasses.replace(cfgs, policy=dataclasses.replace(cfgs.policy, state_dim=state_dim))
     check_pipeline_matches(cfgs.pipeline, cfgs.policy)
     return cfgs
 
@@ -146,15 +154,16 @@ def resume_configs(run_dir: str, run_changes: dict | None = None,
 
 def _preset_batch(preset: str) -> dict:
     # Paper: batch 240 on one GPU. The CPU presets trade batch for steps so the default run fits minutes.
-    return {"batch_size": {"paper": 240, "small": 8, "tiny": 2}.get(preset, 8)}
+    return {"batch_size": {"paper": 240, "small": 8, "tiny": 2, "state": 64}.get(preset, 8)}
 
 
 def check_pipeline_matches(pipeline: PipelineConfig, policy_cfg: PolicyConfig) -> None:
     """Raise ValueError if the batches the pipeline builds do not have the policy's sizes."""
     for field, want in (("image_size", policy_cfg.image_size), ("ft_history", policy_cfg.ft_history),
-                        ("horizon", policy_cfg.action_horizon)):
+                        ("horizon", policy_cfg.action_horizon), ("obs", policy_cfg.obs)):
         if getattr(pipeline, field) != want:
-            raise ValueError(f"pipeline.{field}={getattr(pipeline, field)} does not match the policy's {want}")
+            raise ValueError(f"pipeline.{field}={getattr(pipeline, field)!r} does not match the policy's {want!r}"
+                             + ("; choose the observation mode with --obs" if field == "obs" else ""))
 
 
 def default_run_dir(run_cfg: RunConfig, root: str = artifacts.DEFAULT_ROOT) -> str:
@@ -162,8 +171,9 @@ def default_run_dir(run_cfg: RunConfig, root: str = artifacts.DEFAULT_ROOT) -> s
     return os.path.join(root, f"{run_cfg.task}-{run_cfg.policy}-{run_cfg.preset}-{stamp}")
 
 
-def prepare_dataset(run_cfg: RunConfig, *, progress: bool = True, log=print) -> str:
-    """The validated dataset folder for ``run_cfg``, generating ``num_demos`` episodes first if absent."""
+def prepare_dataset(run_cfg: RunConfig, *, progress: bool = True, log=print, render: bool = True) -> str:
+    """The validated dataset folder for ``run_cfg``, generating ``num_demos`` episodes first if absent
+    (without RGB-D when ``render`` is False: enough for state observations, and much faster)."""
     from foarjax import demos
     from foarjax.data import validate_dataset
     from foarjax.data.writer import META_FILE
@@ -178,6 +188,8 @@ def prepare_dataset(run_cfg: RunConfig, *, progress: bool = True, log=print) -> 
             argv += ["--camera", "{}x{}".format(*run_cfg.demo_camera)]
         if run_cfg.demo_max_steps is not None:
             argv += ["--max-steps", str(run_cfg.demo_max_steps)]
+        if not render:
+            argv += ["--no-render"]
         summary = demos.generate(demos.parse_args(argv + ([] if progress else ["--quiet"])))
         log(f"generated {summary['episodes']} episodes ({summary['steps']} steps, expert ASR "
             f"{summary['expert_asr']:.2f}) in {summary['compile_s'] + summary['run_s']:.0f} s")
@@ -194,11 +206,29 @@ def norm_stats_for(dataset, pipeline: PipelineConfig) -> dict:
     """Action bounds from the demonstrations, widened by the augmentation's reach (see data/normalize)."""
     from foarjax.data.normalize import compute_norm_stats
 
+    from foarjax.data.normalize import compute_state_stats
+
     action = np.asarray(dataset["action"])
     aug = pipeline.augment
-    return compute_norm_stats(action[:, :3], width=action[:, 9],
-                              translation=aug.translation if aug.spatial else 0.0,
-                              rotation_deg=aug.rotation_deg if aug.spatial else 0.0)
+    stats = compute_norm_stats(action[:, :3], width=action[:, 9],
+                               translation=aug.translation if aug.spatial else 0.0,
+                               rotation_deg=aug.rotation_deg if aug.spatial else 0.0)
+    if pipeline.obs == "state":
+        stats.update(compute_state_stats(np.asarray(dataset["state"])))
+    return stats
+
+
+def check_dataset_matches(dataset, dataset_path: str, policy_cfg: PolicyConfig) -> None:
+    """Raise ValueError if a state-observation policy's dataset has no state, or one of another size."""
+    if policy_cfg.obs != "state":
+        return
+    if "state" not in dataset.fields:
+        raise ValueError(f"{dataset_path} has no 'state' field (it was generated before state observations were "
+                         f"recorded); regenerate it: python -m foarjax.demos --task {dataset.task} --out DIR --no-render")
+    size = dataset.meta["features"]["state"]["shape"][0]
+    if size != policy_cfg.state_dim:
+        raise ValueError(f"{dataset_path}: its state observations have {size} entries, the policy expects "
+                         f"{policy_cfg.state_dim} (the task's state changed since the dataset was made); regenerate it")
 
 
 def run_config_dict(cfgs: RunConfigs, *, norm_stats: dict, dataset, dataset_path: str) -> dict:
@@ -284,9 +314,10 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
         now = time.perf_counter()
         phases[name], phase_start = now - phase_start, now
 
-    dataset_path = prepare_dataset(run_cfg, progress=progress, log=log)
+    dataset_path = prepare_dataset(run_cfg, progress=progress, log=log, render=cfgs.policy.obs != "state")
     phase("dataset_s")
     dataset = open_dataset(dataset_path, expected_task=run_cfg.task)
+    check_dataset_matches(dataset, dataset_path, cfgs.policy)
     norm_stats = norm_stats_for(dataset, cfgs.pipeline)
     config = run_config_dict(cfgs, norm_stats=norm_stats, dataset=dataset, dataset_path=dataset_path)
     if resume and saved["dataset"]["checksum"] != config["dataset"]["checksum"]:

@@ -9,6 +9,9 @@ The statistics are a plain JSON-able dict::
 
     {"trans_min": [3], "trans_max": [3], "width_min": float, "width_max": float, "ft_scale": [6]}
 
+plus, for state-observation policies, ``"state_min"`` and ``"state_max"`` ([D] each, ``compute_state_stats``):
+each state entry maps linearly from [state_min, state_max] to [-1, 1] by the same formula.
+
 Two ways to get them: ``fixed_norm_stats(NormConfig())`` (constant bounds, the authors' style, widened
 for our workspace) or ``compute_norm_stats(action_xyz, ...)`` (bounds from the demonstrations plus the
 reach of the augmentation, so augmented targets stay inside [-1, 1]; the training default, see
@@ -107,6 +110,34 @@ def compute_norm_stats(action_xyz, *, rotation_center=None, translation: float =
     return check_norm_stats(stats)
 
 
+STATE_MIN_HALF_RANGE = 0.01
+"""State entries that barely vary over the demonstrations (the wipe board's height, a fixed tool
+orientation) get at least this half-range (m, or 6-D rotation units), so that a small deviation at
+evaluation stays a small normalized number instead of exploding."""
+
+
+def compute_state_stats(states, *, min_half_range: float = STATE_MIN_HALF_RANGE) -> dict:
+    """{"state_min": [D], "state_max": [D]}: the demonstrations' per-entry range of the state observation
+    (N, D), each side symmetric about its middle with a half-range of at least ``min_half_range``."""
+    x = np.asarray(states, np.float64)
+    check_array("states", x, (None, None))
+    if x.shape[0] == 0 or x.shape[1] == 0:
+        raise ValueError(f"states: need at least one step of a non-empty state, got shape {x.shape}")
+    mid, half = (x.max(axis=0) + x.min(axis=0)) / 2, np.maximum((x.max(axis=0) - x.min(axis=0)) / 2, min_half_range)
+    return {"state_min": (mid - half).tolist(), "state_max": (mid + half).tolist()}
+
+
+def normalize_state(state: jnp.ndarray, stats: dict) -> jnp.ndarray:
+    """(..., D) state observation -> [-1, 1] over the demonstrations' range (``compute_state_stats``)."""
+    if "state_min" not in stats:
+        raise ValueError("norm stats hold no state range (state_min/state_max): the policy was not trained on "
+                         "state observations")
+    low, high = jnp.asarray(stats["state_min"], jnp.float32), jnp.asarray(stats["state_max"], jnp.float32)
+    if state.shape[-1] != low.shape[0]:
+        raise ValueError(f"state: expected last axis {low.shape[0]} (the trained state size), got {state.shape}")
+    return (state - low) / (high - low) * 2.0 - 1.0
+
+
 def check_norm_stats(stats: dict) -> dict:
     """Validate a stats dict (keys, sizes, min < max); returns it unchanged."""
     need = {"trans_min": 3, "trans_max": 3, "width_min": None, "width_max": None, "ft_scale": 6}
@@ -122,6 +153,14 @@ def check_norm_stats(stats: dict) -> dict:
         raise ValueError("norm stats: width_max must exceed width_min")
     if np.any(np.asarray(stats["ft_scale"]) <= 0):
         raise ValueError("norm stats: ft_scale must be positive")
+    if ("state_min" in stats) != ("state_max" in stats):
+        raise ValueError("norm stats: give both state_min and state_max, or neither")
+    if "state_min" in stats:
+        low, high = np.asarray(stats["state_min"], np.float64), np.asarray(stats["state_max"], np.float64)
+        check_array("norm stats state_min", low, (None,))
+        check_array("norm stats state_max", high, (low.shape[0],))
+        if np.any(high <= low):
+            raise ValueError("norm stats: state_max must exceed state_min in every entry")
     return stats
 
 

@@ -31,12 +31,16 @@ from foarjax.checks import check_array
 from foarjax.data.augment import (AugmentConfig, augment_actions, augment_ft, color_jitter, rotation_center,
                                   sample_rigid, transform_positions)
 from foarjax.data.labels import frame_ft_indices, future_contact_labels
-from foarjax.data.normalize import check_norm_stats, normalize_actions, normalize_ft
+from foarjax.data.normalize import check_norm_stats, normalize_actions, normalize_ft, normalize_state
 from foarjax.geometry import quat_to_matrix, transform_points
 from foarjax.sim.camera import depth_to_points
 
 REQUIRED_FIELDS = ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat", "episode_ends",
                    "ft_episode_ends", "intrinsics", "cam_to_world")
+STATE_REQUIRED_FIELDS = ("state", "action", "ft", "ft_time", "ft_sensor_quat", "episode_ends", "ft_episode_ends",
+                         "cam_to_world")
+"""What a state-observation batch needs: no images (a dataset generated with ``--no-render`` will do)."""
+OBS_MODES = ("pointcloud", "state")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +54,8 @@ class PipelineConfig:
     authors' code: past 1.99 s, future 3.0 s, torque 8 N·m); contact_tare: label from the reading minus
     the mean of each episode's first ``contact_tare_s`` (sensor bias + gripper weight, arm at rest), as
     the evaluation tares its thresholds; False: the raw reading; augment: see ``AugmentConfig``.
+    obs: "pointcloud" (clouds and the predictor's image from RGB-D) or "state" (the dataset's ``state``
+    field, normalized by the norm stats' state range; no images, no spatial augmentation).
     """
 
     image_size: int = 224
@@ -77,8 +83,14 @@ class PipelineConfig:
     # Spatial augmentation is off by default: the simulated camera never moves, and with RISE's ±0.2 m /
     # ±30° the wipe policies never learned to grasp (docs/decisions/data_pipeline.md, docs/results.md).
     augment: AugmentConfig = AugmentConfig(spatial=False)
+    obs: Literal["pointcloud", "state"] = "pointcloud"
 
     def __post_init__(self):
+        if self.obs not in OBS_MODES:
+            raise ValueError(f"PipelineConfig.obs: unknown {self.obs!r}; known: {list(OBS_MODES)}")
+        if self.obs == "state" and self.augment.spatial:
+            raise ValueError("PipelineConfig: spatial augmentation moves point clouds and cannot move a state "
+                             "observation; set pipeline.augment.spatial=False with obs='state'")
         if self.crop_frame not in ("world", "camera"):
             raise ValueError(f"PipelineConfig.crop_frame: unknown {self.crop_frame!r}; known: ['world', 'camera']")
         if any(lo >= hi for lo, hi in zip(self.crop_min, self.crop_max)):
@@ -138,20 +150,33 @@ def build_observation(rgb: jnp.ndarray, depth_m: jnp.ndarray, intrinsics: jnp.nd
             "ft": normalize_ft(ft_camera, norm_stats), "image": _resize(rgb, cfg.image_size)}
 
 
+def build_state_observation(state: jnp.ndarray, ft_camera: jnp.ndarray, norm_stats: dict) -> dict:
+    """Policy observation of a state-observation policy: state (B, D) from ``Task.observe_state`` and
+    ft_camera (B, T_o, 6) raw F/T in the camera frame -> {"state", "ft"}, both normalized."""
+    return {"state": normalize_state(state, norm_stats), "ft": normalize_ft(ft_camera, norm_stats)}
+
+
 def _host(arrays: dict, name: str) -> np.ndarray:
     return np.asarray(arrays[name])
 
 
-def _check_dataset(arrays: dict) -> None:
-    missing = [f for f in REQUIRED_FIELDS if f not in arrays]
+def _check_dataset(arrays: dict, cfg: PipelineConfig) -> None:
+    if cfg.obs == "state":
+        if "state" not in arrays:
+            raise ValueError("make_batch_sampler: the dataset has no 'state' field (it was generated before state "
+                             "observations were recorded); regenerate it with python -m foarjax.demos")
+        missing = [f for f in STATE_REQUIRED_FIELDS if f not in arrays]
+    else:
+        missing = [f for f in REQUIRED_FIELDS if f not in arrays]
     if missing:
         raise ValueError(f"make_batch_sampler: dataset arrays lack field(s) {missing} (a dataset generated "
                          "without rendering has no rgb/depth)")
     # NaNs would silently poison training: reject them once, on the host, when the dataset is loaded.
-    for name in ("ft", "ft_sensor_quat", "ft_time", "action", "intrinsics", "cam_to_world"):
+    checked = ("state",) if cfg.obs == "state" else ("intrinsics",)
+    for name in ("ft", "ft_sensor_quat", "ft_time", "action", "cam_to_world") + checked:
         check_array(f"dataset field {name!r}", _host(arrays, name))
     num_frames = arrays["action"].shape[0]
-    for name in ("rgb", "depth"):
+    for name in ("state",) if cfg.obs == "state" else ("rgb", "depth"):
         if arrays[name].shape[0] != num_frames:
             raise ValueError(f"dataset field {name!r}: {arrays[name].shape[0]} rows, expected {num_frames}")
 
@@ -182,8 +207,11 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
     ``ft_episode_ends`` (cumulative ends), and per-episode ``intrinsics`` and ``cam_to_world``.
     Per-dataset tables (F/T in the camera frame, step -> F/T sample, contact labels) are built here once.
     """
-    _check_dataset(arrays)
+    _check_dataset(arrays, cfg)
     check_norm_stats(norm_stats)
+    if cfg.obs == "state" and "state_min" not in norm_stats:
+        raise ValueError("make_batch_sampler: obs='state' needs the state range in the norm stats "
+                         "(foarjax.data.normalize.compute_state_stats)")
     ends = _host(arrays, "episode_ends").astype(np.int64)
     ft_ends = _host(arrays, "ft_episode_ends").astype(np.int64)
     if ends.size == 0 or ends.size != ft_ends.size:
@@ -203,7 +231,6 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
     episode_of_ft = np.repeat(np.arange(ends.size), ft_ends - ft_starts)
 
     cam_to_world = jnp.asarray(arrays["cam_to_world"], jnp.float32)
-    intrinsics = jnp.asarray(arrays["intrinsics"], jnp.float32)
     ft_camera = ft_to_camera(raw_ft, jnp.asarray(arrays["ft_sensor_quat"], jnp.float32),
                              cam_to_world[jnp.asarray(episode_of_ft)])
     tables = dict(
@@ -214,8 +241,12 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
         frame_ft=jnp.asarray(np.concatenate(frame_ft), jnp.int32),
         labels=jnp.asarray(np.concatenate(labels), jnp.float32),
     )
-    data = dict(tables, rgb=arrays["rgb"], depth=arrays["depth"], action=jnp.asarray(arrays["action"], jnp.float32),
-                ft_camera=ft_camera, intrinsics=intrinsics, cam_to_world=cam_to_world)
+    data = dict(tables, action=jnp.asarray(arrays["action"], jnp.float32), ft_camera=ft_camera,
+                cam_to_world=cam_to_world)
+    if cfg.obs == "state":
+        data["state"] = jnp.asarray(arrays["state"], jnp.float32)
+    else:
+        data.update(rgb=arrays["rgb"], depth=arrays["depth"], intrinsics=jnp.asarray(arrays["intrinsics"], jnp.float32))
     # The dataset travels as an argument, not as closed-over constants that jit would embed in the program.
     gather_jit = jax.jit(functools.partial(_gather, cfg=cfg, norm_stats=norm_stats))
     sample_jit = jax.jit(functools.partial(_sample, cfg=cfg, norm_stats=norm_stats), static_argnums=2)
@@ -262,6 +293,10 @@ def _gather(data: dict, key: jax.Array, frame_index: jnp.ndarray, *, cfg: Pipeli
     offsets_ft = jnp.arange(cfg.ft_history) - (cfg.ft_history - 1)
     ft_index = jnp.maximum(data["frame_ft"][frame_index][:, None] + offsets_ft, data["ft_start"][episode][:, None])
     ft = data["ft_camera"][ft_index]  # (B, T_o, 6) camera frame, N and N·m
+    if cfg.obs == "state":
+        out = {"state": normalize_state(data["state"][frame_index], norm_stats), "ft": normalize_ft(ft, norm_stats),
+               "action": normalize_actions(actions, norm_stats), "contact": data["labels"][frame_index]}
+        return out, _batch_metrics(out["action"], frame_index)
 
     rgb, _ = color_jitter(key_jitter, data["rgb"][frame_index].astype(jnp.float32) / 255.0, cfg.augment)
     depth_m = data["depth"][frame_index].astype(jnp.float32) * cfg.depth_scale
@@ -276,12 +311,20 @@ def _gather(data: dict, key: jax.Array, frame_index: jnp.ndarray, *, cfg: Pipeli
 
     out = {"cloud_xyz": points, "cloud_rgb": colors, "cloud_mask": mask, "ft": ft,
            "image": _resize(rgb, cfg.image_size), "action": actions, "contact": data["labels"][frame_index]}
+    return out, _batch_metrics(actions, frame_index, jnp.sum(mask, axis=1))
+
+
+def _batch_metrics(actions: jnp.ndarray, frame_index: jnp.ndarray, points: jnp.ndarray | None = None) -> dict:
+    """The sampler's metrics (``BatchSampler``) from the normalized actions and the points per cloud (B,)
+    (None for state observations: no cloud, none empty, mean 0)."""
     bounded = jnp.concatenate([actions[..., :3], actions[..., 9:]], axis=-1)
-    metrics = {"empty_clouds": jnp.sum(~jnp.any(mask, axis=1)).astype(jnp.int32),
-               "mean_points": jnp.mean(jnp.sum(mask, axis=1).astype(jnp.float32)),
-               "action_out_of_range": jnp.mean((jnp.abs(bounded) > 1.0).astype(jnp.float32)),
-               "frame_index": frame_index}
-    return out, metrics
+    if points is None:
+        empty, mean_points = jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32)
+    else:
+        empty, mean_points = jnp.sum(points == 0).astype(jnp.int32), jnp.mean(points.astype(jnp.float32))
+    return {"empty_clouds": empty, "mean_points": mean_points,
+            "action_out_of_range": jnp.mean((jnp.abs(bounded) > 1.0).astype(jnp.float32)),
+            "frame_index": frame_index}
 
 
 def _sample(data: dict, key: jax.Array, batch_size: int, *, cfg: PipelineConfig, norm_stats: dict):

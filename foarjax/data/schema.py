@@ -76,6 +76,19 @@ def image_specs(height: int, width: int) -> tuple[FieldSpec, FieldSpec]:
     )
 
 
+STATE_FIELD = "state"
+"""The task's privileged state observation (``Task.observe_state``): optional, absent in datasets written
+before state observations were recorded."""
+
+
+def state_spec(dim: int) -> FieldSpec:
+    """The ``state`` (dim,) float32 spec: the task's state observation at each control step."""
+    if int(dim) < 1:
+        raise ValueError(f"state observation size must be positive, got {dim}")
+    return FieldSpec(STATE_FIELD, (int(dim),), "float32", "control",
+                     "privileged scene state (Task.observe_state; world frame, m): no post-grasp tool pose")
+
+
 def field_specs(height: int | None, width: int | None) -> dict[str, FieldSpec]:
     """All required fields for a camera of ``height`` x ``width`` pixels (None: no images stored)."""
     specs = list(_core_specs())

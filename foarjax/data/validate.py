@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-from foarjax.data.schema import INDEX_FIELDS, SCHEMA_VERSION, field_specs
+from foarjax.data.schema import INDEX_FIELDS, SCHEMA_VERSION, STATE_FIELD, field_specs, state_spec
 from foarjax.data.writer import DATASET_FORMAT, META_FILE, sha256_file
 
 _META_KEYS = ("schema_version", "task", "fps", "ft_rate", "ft_samples_per_step", "num_episodes",
@@ -73,6 +73,12 @@ def _check_schema(meta: dict) -> None:
     except (TypeError, ValueError) as err:
         raise DatasetError(f"{META_FILE}: bad image_size {image_size!r} ({err})") from None
     features = meta["features"]
+    if STATE_FIELD in features:  # optional; when present it must be a (D,) float32 control-rate field
+        shape = features[STATE_FIELD].get("shape") or [0]
+        try:
+            specs[STATE_FIELD] = state_spec(shape[0])
+        except (TypeError, ValueError, IndexError) as err:
+            raise DatasetError(f"field {STATE_FIELD!r}: bad shape {shape!r} in {META_FILE} ({err})") from None
     for name, spec in specs.items():
         if name not in features:
             raise DatasetError(f"field {name!r}: missing from {META_FILE} features")

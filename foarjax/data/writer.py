@@ -28,8 +28,8 @@ from typing import Mapping
 
 import numpy as np
 
-from foarjax.data.schema import (INDEX_FIELDS, SCHEMA_VERSION, FieldSpec, extra_spec, field_specs,
-                                 ft_samples_per_step)
+from foarjax.data.schema import (INDEX_FIELDS, SCHEMA_VERSION, STATE_FIELD, FieldSpec, extra_spec, field_specs,
+                                 ft_samples_per_step, state_spec)
 
 DATASET_FORMAT = "foarjax-dataset"
 META_FILE = "meta.json"
@@ -135,6 +135,11 @@ class DatasetWriter:
         elif "depth" in batch:
             raise ValueError("field 'depth' given without 'rgb'; store both images or neither")
         specs = field_specs(*(self.image_size or (None, None)))
+        state = batch.get(STATE_FIELD)
+        if state is not None:
+            if state.ndim != 3:
+                raise ValueError(f"field {STATE_FIELD!r}: expected shape (E, T_max, D), got {state.shape}")
+            specs[STATE_FIELD] = state_spec(state.shape[2])
         for name, x in batch.items():
             if name in specs or name in INDEX_FIELDS:
                 if name in INDEX_FIELDS:

@@ -127,3 +127,40 @@ def detect_contact(cfg: PolicyConfig, ft: jax.Array) -> jax.Array:
     torque = jnp.linalg.norm(newest[:, 3:], axis=-1) * cfg.ft_torque_scale
     hit = (force > cfg.contact_force_threshold) | (torque > cfg.contact_torque_threshold)
     return hit.astype(jnp.float32)
+
+
+def init_state_encoder(key, cfg: PolicyConfig, out_width: int | None = None) -> dict:
+    """MLP state_dim -> state_encoder_widths -> out_width (default d_model), LayerNorm after each Linear."""
+    if cfg.state_dim < 1:
+        raise ValueError("policy config obs='state' needs state_dim, the task's state size (Task.state_dim); "
+                         "the trainer sets it from the task: dataclasses.replace(cfg, state_dim=task.state_dim)")
+    width = cfg.transformer.d_model if out_width is None else out_width
+    return init_mlp(key, cfg.state_dim, cfg.state_encoder_widths + (width,), layer_norm_each=True)
+
+
+def state_feature(params: dict, state: jax.Array) -> jax.Array:
+    """(B, state_dim) normalized state -> (B, width): Linear -> LayerNorm -> ReLU per hidden layer, the last
+    layer's LayerNorm output without ReLU (a normalized feature like the transformer readout's)."""
+    with jax.named_scope("state_encoder"):
+        return mlp(params, state, relu_last=False)
+
+
+def init_state_contact_predictor(key, cfg: PolicyConfig) -> tuple[dict, dict]:
+    """The contact predictor of state observations: the image branch's ResNet18 becomes a state MLP (its
+    own weights, hidden widths ``state_encoder_widths``); F/T MLP and linear head as with images."""
+    key_state, key_ft, key_head = jax.random.split(key, 3)
+    widths = cfg.predictor_force_widths
+    width = cfg.state_encoder_widths[-1]
+    params = {"state_encoder": init_state_encoder(key_state, cfg, width),
+              "force_mlp": init_mlp(key_ft, cfg.ft_tokens * 6, widths, layer_norm_each=False),
+              "head": init_dense(key_head, width + widths[-1], 1)}
+    return params, {}
+
+
+def state_contact_predictor_logit(params: dict, cfg: PolicyConfig, state: jax.Array, ft: jax.Array) -> jax.Array:
+    """state (B, state_dim) normalized, ft (B, T_o, 6) -> logit of future contact (B,)."""
+    with jax.named_scope("contact_predictor"):
+        state_features = relu(state_feature(params["state_encoder"], state))
+        flat_ft = subsample_ft(cfg, ft).reshape(ft.shape[0], -1)
+        force_features = mlp(params["force_mlp"], flat_ft, relu_last=False)
+        return dense(params["head"], jnp.concatenate([state_features, force_features], axis=-1))[:, 0]

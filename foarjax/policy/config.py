@@ -18,6 +18,7 @@ from foarjax.nn.transformer import TransformerConfig
 from foarjax.nn.unet1d import UNet1DConfig
 
 POLICY_NAMES = ("foar", "rise", "force_token", "force_concat", "foar_3dcls", "foar_mlp", "foar_detect", "dp")
+OBS_MODES = ("pointcloud", "state")
 FT_RATES_HZ = (2, 10, 100)
 FT_SENSOR_RATE_HZ = 100
 
@@ -36,6 +37,12 @@ class PolicyConfig:
     time, "flatten" = MLP on the flattened history. ``contact_force_threshold``/``contact_torque_threshold``
     (foar_detect only, N and N·m) with ``ft_force_scale``/``ft_torque_scale`` undoing the F/T
     normalization. ``compute_dtype``: dtype of the forward pass (params are stored in float32).
+
+    ``obs``: "pointcloud" (the paper: sparse encoder + point transformer -> h_s; the contact predictor and
+    ``dp`` see the RGB frame) or "state" (an MLP over the task's privileged state observation of
+    ``state_dim`` entries -> h_s, hidden widths ``state_encoder_widths``, LayerNorm + ReLU; the contact
+    predictor and ``dp`` see the state through an MLP of the same widths). ``state_dim`` is the task's
+    ``Task.state_dim`` (the trainer fills it in from the task; 0 = not yet known).
     """
 
     name: str = "foar"
@@ -61,8 +68,16 @@ class PolicyConfig:
     head_groups: int = 8
     diffusion: DiffusionConfig = DiffusionConfig()
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    obs: Literal["pointcloud", "state"] = "pointcloud"
+    state_dim: int = 0
+    state_encoder_widths: tuple[int, ...] = (256, 256)
 
     def __post_init__(self):
+        if self.obs not in OBS_MODES:
+            raise ValueError(f"obs must be one of {list(OBS_MODES)}, got {self.obs!r}")
+        if self.state_dim < 0 or not self.state_encoder_widths:
+            raise ValueError(f"state_dim must be >= 0 and state_encoder_widths non-empty, got {self.state_dim}, "
+                             f"{self.state_encoder_widths}")
         if self.name not in POLICY_NAMES:
             raise ValueError(f"unknown policy {self.name!r}; known: {list(POLICY_NAMES)}")
         if self.ft_rate_hz not in FT_RATES_HZ:
@@ -133,7 +148,20 @@ def tiny(name: str = "foar") -> PolicyConfig:
                         head_step_embed_dim=16, head_down_dims=(16, 32), head_kernel_size=3)
 
 
-PRESETS = {"paper": paper, "small": small, "tiny": tiny}
+def state(name: str = "foar") -> PolicyConfig:
+    """State observations on a 2-core CPU (the force study of docs/results.md): ``python -m foarjax.train
+    --task wipe --preset state --num-demos 50 --steps 6000``. The state MLP replaces the point branch; the F/T
+    transformer (d 128, 2 + 1 layers) sees the 200-sample history at 10 Hz (20 tokens); the head's widths
+    are a quarter of the paper's (64, 128), which nearly halves the FoAR step on the CPU."""
+    return PolicyConfig(name=name, obs="state",
+                        transformer=TransformerConfig(d_model=128, num_heads=4, num_encoder_layers=2,
+                                                      num_decoder_layers=1, dim_feedforward=512, dropout=0.1),
+                        point_encoder=dataclasses.replace(sparse_encoder_preset("tiny"), out_channels=128),
+                        force_mlp_widths=(64, 128), ft_rate_hz=10, predictor_force_widths=(128, 128),
+                        state_encoder_widths=(256, 256), head_step_embed_dim=64, head_down_dims=(64, 128))
+
+
+PRESETS = {"paper": paper, "small": small, "tiny": tiny, "state": state}
 
 
 def policy_preset(preset: str, name: str = "foar") -> PolicyConfig:

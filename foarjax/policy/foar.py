@@ -6,7 +6,7 @@
     foar_detect   as foar, but phi = 1[|F| > 8 N or |tau| > 5 N m] on the newest F/T sample; no BCE
     force_concat  h = [h_s ; h_f], no gating (RISE force-concat); phi reported as 0
 
-h_s: sparse ResNet14 tokens -> point transformer readout; h_f: per-sample F/T MLP tokens with 1-D
+h_s: sparse ResNet14 tokens -> point transformer readout (state observations: an MLP over the state); h_f: per-sample F/T MLP tokens with 1-D
 sinusoidal positions -> force transformer readout. phi is not detached: the action loss trains the
 predictor too, as in the authors' code.
 """
@@ -29,9 +29,12 @@ FAMILY = ("foar", "foar_mlp", "foar_3dcls", "foar_detect", "force_concat")
 def init_encoder(key, cfg: PolicyConfig) -> tuple[dict, dict]:
     keys = jax.random.split(key, 6)
     d = cfg.transformer.d_model
-    point_params, point_state = blocks.init_point_encoder(keys[0], cfg)
-    params = {"point_encoder": point_params, "point_transformer": init_transformer(keys[1], cfg.transformer)}
-    state = {"point_encoder": point_state}
+    if cfg.obs == "state":
+        params, state = {"state_encoder": blocks.init_state_encoder(keys[0], cfg)}, {}
+    else:
+        point_params, point_state = blocks.init_point_encoder(keys[0], cfg)
+        params = {"point_encoder": point_params, "point_transformer": init_transformer(keys[1], cfg.transformer)}
+        state = {"point_encoder": point_state}
     if cfg.name == "foar_mlp" and cfg.force_mlp_pool == "flatten":
         params["force_encoder"] = blocks.init_mlp(keys[2], cfg.ft_tokens * 6, cfg.force_mlp_widths + (d,),
                                                   layer_norm_each=True)
@@ -40,7 +43,8 @@ def init_encoder(key, cfg: PolicyConfig) -> tuple[dict, dict]:
     if cfg.name != "foar_mlp":
         params["force_transformer"] = init_transformer(keys[3], cfg.transformer)
     if cfg.name in ("foar", "foar_mlp"):
-        params["contact_predictor"], state["contact_predictor"] = blocks.init_contact_predictor(keys[4], cfg)
+        init_predictor = blocks.init_state_contact_predictor if cfg.obs == "state" else blocks.init_contact_predictor
+        params["contact_predictor"], state["contact_predictor"] = init_predictor(keys[4], cfg)
     elif cfg.name == "foar_3dcls":
         params["contact_predictor"] = {"head": init_dense(keys[4], d, 1)}
     if cfg.name != "force_concat":
@@ -67,11 +71,15 @@ def _force_feature(params, cfg: PolicyConfig, ft, key, train) -> jax.Array:
 def encode(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
     key_points, key_force = jax.random.split(key) if key is not None else (None, None)
     dtype = jnp.dtype(cfg.compute_dtype)
-    tokens, pos, valid, point_state = blocks.point_tokens(params["point_encoder"], state["point_encoder"], cfg,
-                                                          obs, train=train)
-    new_state = {**state, "point_encoder": point_state}
-    h_s = blocks.readout(params["point_transformer"], cfg, tokens, pos, valid, key_points, train,
-                         name="point_transformer")
+    if cfg.obs == "state":
+        new_state = dict(state)
+        h_s = blocks.state_feature(params["state_encoder"], obs["state"].astype(dtype))
+    else:
+        tokens, pos, valid, point_state = blocks.point_tokens(params["point_encoder"], state["point_encoder"], cfg,
+                                                              obs, train=train)
+        new_state = {**state, "point_encoder": point_state}
+        h_s = blocks.readout(params["point_transformer"], cfg, tokens, pos, valid, key_points, train,
+                             name="point_transformer")
     ft = obs["ft"].astype(dtype)
     h_f = _force_feature(params, cfg, ft, key_force, train)
     batch = h_s.shape[0]
@@ -79,7 +87,9 @@ def encode(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
         return Encoding(jnp.concatenate([h_s, h_f], axis=-1), None, jnp.zeros((batch,), jnp.float32), new_state)
 
     logit = None
-    if cfg.name in ("foar", "foar_mlp"):
+    if cfg.name in ("foar", "foar_mlp") and cfg.obs == "state":
+        logit = blocks.state_contact_predictor_logit(params["contact_predictor"], cfg, obs["state"].astype(dtype), ft)
+    elif cfg.name in ("foar", "foar_mlp"):
         logit, predictor_state = blocks.contact_predictor_logit(
             params["contact_predictor"], state["contact_predictor"], cfg, obs["image"].astype(dtype), ft,
             train=train)

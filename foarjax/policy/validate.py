@@ -12,6 +12,8 @@ _POINT_KEYS = ("cloud_xyz", "cloud_rgb", "cloud_mask")
 
 def required_obs_keys(cfg: PolicyConfig) -> tuple[str, ...]:
     """Observation keys the policy reads."""
+    if cfg.obs == "state":
+        return ("state",) if cfg.name in ("dp", "rise") else ("state", "ft")
     if cfg.name == "dp":
         return ("image",)
     keys = _POINT_KEYS
@@ -49,6 +51,8 @@ def validate_batch(cfg: PolicyConfig, batch: Mapping, *, training: bool = True) 
             raise ValueError("cloud_xyz: the cloud has no points (N = 0)")
         check_array("cloud_rgb", batch["cloud_rgb"], (b, n, 3), dtype_kind="f")
         check_array("cloud_mask", batch["cloud_mask"], (b, n), dtype_kind="b")
+    if "state" in keys:
+        check_array("state", batch["state"], (b, cfg.state_dim), dtype_kind="f")
     if "ft" in keys:
         check_array("ft", batch["ft"], (b, cfg.ft_history, 6), dtype_kind="f")
     if "image" in keys:

@@ -1,7 +1,8 @@
 """Batched expert rollouts: ``lax.scan`` over T_max control steps of all seeds at once (vmapped), jitted as
 one call or as chunks of steps (``foarjax.chunked_loop``).
 
-Per control step t the episode records the observation *before* the action (RGB-D, TCP pose, width), the
+Per control step t the episode records the observation *before* the action (RGB-D, TCP pose, width, the
+task's state observation ``task.observe_state``), the
 action the expert sends at t (converted to the camera frame, as the dataset stores it), the expert phase,
 the task progress after the step, and the 10 F/T samples measured *during* step t (times
 t·0.1 + 0.01 … t·0.1 + 0.1 s, the sensor's noisy reading: load + bias + noise, sensor frame).
@@ -80,7 +81,8 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
         action, es, phase = expert.expert_action(task, es, state, expert_cfg)
         pos, rot = state.data.site_xpos[task.robot.tcp_site], state.data.xquat[task.robot.gripper_body]
         obs = {"ee_pos": pos, "ee_quat": _quat_mul(rot, TCP_QUAT_IN_GRIPPER),
-               "gripper_width": state.data.qpos[task.robot.qpos_adr[6]] + state.data.qpos[task.robot.qpos_adr[7]]}
+               "gripper_width": state.data.qpos[task.robot.qpos_adr[6]] + state.data.qpos[task.robot.qpos_adr[7]],
+               "state": task.observe_state(state)}
         if render:
             rgb, depth = task.render(state, jax.random.fold_in(render_key, t))
             obs["rgb"] = rgb

@@ -25,7 +25,7 @@ import numpy as np
 from mujoco import mjx
 
 from foarjax.checks import check_array
-from foarjax.geometry import matrix_to_rotation_6d
+from foarjax.geometry import matrix_to_rotation_6d, quat_to_matrix
 from foarjax.sim import robot as robot_lib
 from foarjax.sim.scene import FT_PER_CONTROL, FT_STRIDE, SUBSTEPS, SceneParts, assemble_scene
 
@@ -116,6 +116,15 @@ def hold_if_stopped(task_state: dict, action: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(task_state["stopped"], task_state["stop_target"], action)
 
 
+def pool_cells(cells: jnp.ndarray, blocks: tuple[int, ...]) -> jnp.ndarray:
+    """(prod(blocks),) float32: the fraction of True cells in each of ``blocks`` equal blocks of a boolean
+    cell grid (each grid axis must divide evenly by its block count), row-major."""
+    if len(blocks) != cells.ndim or any(n % b for n, b in zip(cells.shape, blocks)):
+        raise ValueError(f"pool_cells: grid {cells.shape} does not split into {blocks} equal blocks")
+    split = [d for n, b in zip(cells.shape, blocks) for d in (b, n // b)]
+    return jnp.mean(cells.reshape(split).astype(jnp.float32), axis=tuple(range(1, 2 * cells.ndim, 2))).reshape(-1)
+
+
 def pair_touching(data, geom_a: int, geom_b: int) -> jnp.ndarray:
     """() bool: the two geoms have a contact with penetration (dist < 0)."""
     contact = data._impl.contact
@@ -202,7 +211,10 @@ class Task:
             ft_bias=self.sample_ft_bias(bias_key), key=key, step=jnp.zeros((), jnp.int32),
             prev_target=target,
             metrics={}, info={"grasp_active": jnp.zeros((), bool), "grasp_pos": jnp.zeros(3),
-                              "grasp_quat": jnp.array([1.0, 0.0, 0.0, 0.0])})
+                              "grasp_quat": jnp.array([1.0, 0.0, 0.0, 0.0]),
+                              # the tool's pose where the episode put it (seen before any grasp): the state
+                              # observation's tool pose, which never follows the tool into the hand
+                              "tool_pose0": data.qpos[self.tool_qpos_adr:self.tool_qpos_adr + 7]})
         return state.replace(metrics=self.task_metrics(state))
 
     def sample_ft_bias(self, key: jnp.ndarray) -> jnp.ndarray:
@@ -296,6 +308,43 @@ class Task:
 
         lighting = sample_lighting(jax.random.fold_in(state.key, LIGHTING_STREAM), self.cfg.camera)
         return render_rgbd(self.mjx_model, state.data, self.cfg.camera, key, paint=paint, lighting=lighting)
+
+    # ---- state observation ------------------------------------------------------------------------
+    def coarse_progress(self, state: State) -> jnp.ndarray:
+        """(K,) float32 the task's visible progress, coarsely (the camera sees it painted); default: the
+        progress metric alone. Subclasses pool their cell grids (``pool_cells``)."""
+        return jnp.atleast_1d(state.metrics["progress"]).astype(jnp.float32)
+
+    def state_layout(self) -> tuple[tuple[str, int], ...]:
+        """The state observation's parts in order, as (name, size); see ``observe_state``."""
+        if getattr(self, "_state_layout", None) is None:
+            num_mocap = int(self.mj_model.nmocap)
+            shape = jax.eval_shape(lambda: self.coarse_progress(self.reset(jax.random.PRNGKey(0)))).shape
+            self._state_layout = (("tcp_pos", 3), ("tcp_rot6d", 6), ("gripper_width", 1), ("tool_pos_at_reset", 3),
+                                  ("tool_rot6d_at_reset", 6), ("object_pos", 3 * num_mocap),
+                                  ("object_rot6d", 6 * num_mocap), ("coarse_progress", int(shape[0])))
+        return self._state_layout
+
+    @property
+    def state_dim(self) -> int:
+        """Length of ``observe_state``'s vector."""
+        return sum(size for _, size in self.state_layout())
+
+    def observe_state(self, state: State) -> jnp.ndarray:
+        """(state_dim,) float32 privileged low-dimensional scene state, world frame, m (``state_layout``):
+        the measured TCP pose and finger opening, the tool's pose *at reset*, the current pose of every
+        posed object (the task's mocap bodies: board, cucumber, rack, pepper) and ``coarse_progress``.
+
+        It never holds the tool's pose after a grasp (nor the grasp weld's offset), so where the tool sits
+        in the hand (the grasp offset) stays hidden: finding it is what the F/T input is for.
+        """
+        pos, rot = robot_lib.tcp_pose(self.robot, state.data)
+        width = robot_lib.gripper_width(self.robot, state.data)
+        tool0 = state.info["tool_pose0"]
+        objects_rot = jax.vmap(lambda q: matrix_to_rotation_6d(quat_to_matrix(q)))(state.data.mocap_quat)
+        return jnp.concatenate([pos, matrix_to_rotation_6d(rot), width[None], tool0[:3],
+                                matrix_to_rotation_6d(quat_to_matrix(tool0[3:])), state.data.mocap_pos.reshape(-1),
+                                objects_rot.reshape(-1), self.coarse_progress(state)]).astype(jnp.float32)
 
     def metrics(self, state: State) -> dict:
         """Task metrics of ``state`` (dict of () arrays): score, success flags, progress."""

@@ -32,7 +32,7 @@ from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig
 from foarjax.sim.scene import CONTROL_DT, SceneParts
 from foarjax.sim.tasks.base import (State, Task, hold_if_stopped, latch_protective_stop, pair_normal_force,
-                                    protective_stop_fields)
+                                    pool_cells, protective_stop_fields)
 from foarjax.sim.tasks.peel import axial_coordinates
 from foarjax.sim.tasks.registry import replace_config
 
@@ -318,6 +318,10 @@ class ChopTask(Task):
         return state.replace(metrics=self.task_metrics(state))
 
     # ---- metrics and paint ------------------------------------------------------------------------
+    def coarse_progress(self, state: State) -> jnp.ndarray:
+        """(12,) the cut fraction of each twelfth of the pepper's length (``num_bins`` bins, axial order)."""
+        return pool_cells(state.task["cut"], (12,))
+
     def task_metrics(self, state: State) -> dict:
         c = self.cfg
         task_state = state.task

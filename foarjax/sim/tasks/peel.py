@@ -27,7 +27,7 @@ from foarjax.sim.camera import CameraConfig
 from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig
 from foarjax.sim.scene import SceneParts
-from foarjax.sim.tasks.base import State, Task, pair_normal_force
+from foarjax.sim.tasks.base import State, Task, pair_normal_force, pool_cells
 from foarjax.sim.tasks.registry import replace_config
 
 Vec2 = tuple[float, float]
@@ -269,6 +269,10 @@ class PeelTask(Task):
         return state.replace(metrics=self.task_metrics(state))
 
     # ---- metrics and paint ------------------------------------------------------------------------
+    def coarse_progress(self, state: State) -> jnp.ndarray:
+        """(8,) the peeled fraction of each eighth of the skin strip (``num_cells`` cells, axial order)."""
+        return pool_cells(state.task["peeled"], (8,))
+
     def task_metrics(self, state: State) -> dict:
         c = self.cfg
         task_state = state.task

@@ -38,7 +38,7 @@ from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig
 from foarjax.sim.scene import CONTROL_DT, SceneParts
 from foarjax.sim.tasks.base import (State, Task, hold_if_stopped, latch_protective_stop, pair_normal_force,
-                                    protective_stop_fields)
+                                    pool_cells, protective_stop_fields)
 from foarjax.sim.tasks.registry import replace_config
 
 Vec2 = tuple[float, float]
@@ -326,6 +326,10 @@ class WipeTask(Task):
         gripper->eraser pose ``grasp_pos`` (3,) m, ``grasp_rot`` (3, 3) in the gripper frame."""
         pad_bottom = grasp_pos + grasp_rot @ jnp.array([0.0, 0.0, -self.cfg.pad_half_size[2]])
         return -self.robot_cfg.tcp_depth - pad_bottom[2]
+
+    def coarse_progress(self, state: State) -> jnp.ndarray:
+        """(8,) the fraction of each 4 x 2 block of the ink grid (16 x 10 cells) still inked."""
+        return pool_cells(state.task["ink"], (4, 2))
 
     def episode_diagnostics(self, state: State) -> dict:
         """``grasp_height`` (m): ``tcp_height_above_pad`` of the last grasp that closed (the experts grasp

@@ -1,0 +1,115 @@
+"""State observations end to end on the CPU: demos without rendering record the state, a tiny state run
+trains and resumes exactly, evaluation renders nothing, and old datasets get a clear error."""
+
+import dataclasses
+import json
+import os
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from foarjax import evaluate as ev
+from foarjax import sim, train_loop
+from foarjax.data import open_dataset
+from foarjax.run_artifacts import load_trained_policy
+
+TASK, POLICY, STEPS = "wipe", "foar", 4
+
+
+@pytest.fixture(scope="module")
+def state_runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("state")
+    quiet = dict(progress=False, log=lambda *_: None)
+
+    def run_cfg(name, steps):
+        return train_loop.RunConfig(task=TASK, policy=POLICY, preset="tiny", obs="state", steps=steps, ckpt_every=2,
+                                    ckpt_min_s=0.0, log_every=1, seed=5, data_dir=str(tmp / "data"), num_demos=2,
+                                    demo_max_steps=6, out_dir=str(tmp / "runs" / name))
+
+    overrides = [f"train.total_steps={STEPS}"]
+    full = train_loop.train(train_loop.resolve_configs(run_cfg("full", STEPS), overrides), **quiet)
+    train_loop.train(train_loop.resolve_configs(run_cfg("split", STEPS // 2), overrides), **quiet)
+    resumed = train_loop.train(train_loop.resume_configs(str(tmp / "runs" / "split"), {"steps": STEPS}),
+                               resume=True, **quiet)
+    return tmp, full, resumed
+
+
+def test_demos_without_rendering_record_the_state(state_runs):
+    tmp, _, _ = state_runs
+    dataset = open_dataset(str(tmp / "data"))
+    assert "rgb" not in dataset.fields and "depth" not in dataset.fields
+    task = sim.make(TASK)
+    state = np.asarray(dataset["state"])
+    assert state.shape == (dataset.num_steps, task.state_dim) and state.dtype == np.float32
+    # the first step's state is the reset state's observation (the episode's seed gives its reset key)
+    first = open_dataset(str(tmp / "data")).episode(0)
+    reset_key = jax.random.split(jax.random.PRNGKey(int(first["seed"])), 3)[0]
+    want = np.asarray(task.observe_state(jax.jit(task.reset)(reset_key)))
+    np.testing.assert_allclose(first["state"][0], want, atol=1e-5)
+    # the TCP position in the state is the recorded ee_pos at every step
+    np.testing.assert_allclose(state[:, :3], np.asarray(dataset["ee_pos"]), atol=1e-6)
+
+
+def test_state_run_config_and_norm_stats(state_runs):
+    _, full, _ = state_runs
+    config = json.load(open(os.path.join(full["run_dir"], "config.json")))
+    assert config["policy"]["obs"] == "state" and config["pipeline"]["obs"] == "state"
+    assert config["policy"]["state_dim"] == sim.make(TASK).state_dim
+    stats = config["norm_stats"]
+    assert len(stats["state_min"]) == len(stats["state_max"]) == config["policy"]["state_dim"]
+    assert np.all(np.asarray(stats["state_max"]) > np.asarray(stats["state_min"]))
+    assert np.isfinite(full["final"]["loss"])
+
+
+def test_state_run_resumes_exactly(state_runs):
+    _, full, resumed = state_runs
+    a = load_trained_policy(full["run_dir"])
+    b = load_trained_policy(resumed["run_dir"])
+    assert a.step == b.step == STEPS
+    for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_state_policy_evaluates_without_rendering(state_runs, monkeypatch):
+    _, full, _ = state_runs
+    trained = load_trained_policy(full["run_dir"])
+    eval_cfg = ev.EvalConfig(episodes=2, batch=2, max_steps=9, video_episodes=1, seed=1)
+    task = ev.make_eval_task(trained, eval_cfg)
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("a state-observation evaluation must not render")
+
+    monkeypatch.setattr(task, "render", no_render)
+    out = ev.evaluate(task, trained, eval_cfg)
+    assert out["frames"].shape[0] == 0  # no video frames without a camera
+    assert out["inference_count"] == 2  # steps 0 and 8
+    for name in ("score", "asr_grasp", "protective_stop", "max_pad_force"):
+        assert out["metrics"][name].shape == (2,)
+    assert np.all(np.isfinite(out["trajectory"]["action"]))
+    assert np.all((out["trajectory"]["phi_pred"] >= 0) & (out["trajectory"]["phi_pred"] <= 1))
+
+
+def test_old_dataset_without_state_is_refused(state_runs, tmp_path):
+    tmp, _, _ = state_runs
+    old = tmp_path / "old"
+    shutil.copytree(tmp / "data", old)
+    meta = json.load(open(old / "meta.json"))
+    del meta["features"]["state"], meta["checksums"]["state.npy"]
+    os.remove(old / "state.npy")
+    json.dump(meta, open(old / "meta.json", "w"))
+    cfg = train_loop.RunConfig(task=TASK, policy="rise", preset="tiny", obs="state", steps=1, data_dir=str(old),
+                               out_dir=str(tmp_path / "run"))
+    with pytest.raises(ValueError, match="no 'state' field.*regenerate"):
+        train_loop.train(train_loop.resolve_configs(cfg), progress=False, log=lambda *_: None)
+
+
+def test_obs_mode_must_agree(tmp_path):
+    cfg = train_loop.RunConfig(task=TASK, policy="rise", preset="tiny")
+    with pytest.raises(ValueError, match="pipeline.obs.*--obs"):
+        train_loop.resolve_configs(cfg, ["policy.obs=state"])
+    resolved = train_loop.resolve_configs(dataclasses.replace(cfg, obs="state"))
+    assert resolved.pipeline.obs == "state" and resolved.policy.state_dim == sim.make(TASK).state_dim
+    with pytest.raises(ValueError, match="spatial augmentation"):
+        train_loop.resolve_configs(dataclasses.replace(cfg, obs="state"), ["pipeline.augment.spatial=True"])
