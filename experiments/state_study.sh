@@ -1,0 +1,75 @@
+#!/bin/bash
+# The state-observation force study of docs/results.md (FoAR against RISE and the fusion variants, state
+# mode, no camera), as named stages on one machine (a GPU or the CPU). Each stage's logs and small outputs
+# go under RESULTS (default results/) and are packed into PACK (default RESULTS.tgz) after every stage, so
+# a job cut off by its time limit keeps what finished. Datasets and runs that already exist are reused.
+#
+#   bash experiments/state_study.sh demos:wipe train:wipe:foar train:wipe:rise eval:wipe:foar::1000 eval:wipe:rise::1000
+#   bash experiments/state_study.sh train:wipe:force_token eval:wipe:force_token eval:wipe:foar:off curve:wipe:foar
+#
+# stages: demos:T (50 demos of task T without rendering, seeds 0-49, into data/T-state)
+#   | train:T:P[:N] (policy P, preset state, N steps (default STEPS), EMA, a checkpoint every 1000 steps,
+#     into runs/T-P-state; TL caps its time, RESUME=1 continues a cut run)
+#   | eval:T:P[:MODE[:E]] (rollout --reactive MODE (default on), E episodes (default 200), --seed EVAL_SEED,
+#     into runs/T-P-state/eval-MODE-E; then experiments/eval_breakdown.py for wipe)
+#   | curve:T:P[:E] (experiments/learning_curve.py over the run's checkpoints, E episodes per point, default 200)
+#   | export:T:P (python -m foarjax.export into exports/T/P-state, packed as export_T_P.tgz)
+# env: RESULTS, PACK, LIMIT (s, the job's budget, default 600), STEPS (default 6000), TL (train time limit, s,
+#   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes).
+set -u
+T0=$(date +%s); LIMIT=${LIMIT:-600}
+R=${RESULTS:-results}; PACK=${PACK:-$R.tgz}; mkdir -p "$R"
+left() { echo $((LIMIT - ($(date +%s) - T0))); }
+pack() { tar czf "$PACK.tmp" -C "$R" . && mv "$PACK.tmp" "$PACK"; }
+log() { echo "[job $(( $(date +%s) - T0 ))s] $*"; }
+export PYTHONUNBUFFERED=1 PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
+
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/device.txt" 2>/dev/null
+python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)" \
+  | tee -a "$R/device.txt"
+
+for st in "$@"; do
+  log "stage $st (left $(left) s)"
+  IFS=: read -r kind t p x y <<< "$st"
+  run=runs/$t-$p-state
+  case $kind in
+    demos)
+      if [ -f "data/$t-state/meta.json" ]; then log "demos exist, reused"; else
+        python3 -m foarjax.demos --task "$t" --num 50 --batch 50 --seed 0 --no-render --out "data/$t-state" --quiet \
+          > "$R/demos_$t.log" 2>&1
+        log "demos rc=$?"; tail -22 "$R/demos_$t.log"; fi ;;
+    train)
+      if [ -d "$run/checkpoints" ] && [ "${RESUME:-0}" = 1 ]; then
+        python3 -m foarjax.train --out "$run" --resume --time-limit "${TL:-240}" --quiet >> "$R/train_$t-$p.log" 2>&1
+        log "train (resumed) rc=$?"
+      elif [ -d "$run/checkpoints" ]; then log "run $run exists, reused"; else
+        python3 -m foarjax.train --task "$t" --policy "$p" --preset state --steps "${x:-${STEPS:-6000}}" \
+          --data "data/$t-state" --out "$run" --train.ema=True --ckpt-every 1000 --ckpt-min-seconds 0 \
+          --run.keep_last=20 --log-every 100 --time-limit "${TL:-240}" --seed 0 --quiet > "$R/train_$t-$p.log" 2>&1
+        log "train rc=$?"; fi
+      tail -12 "$R/train_$t-$p.log"
+      mkdir -p "$R/$t-$p"; cp "$run/config.json" "$run/metrics.jsonl" "$run/loss.png" "$R/$t-$p/" 2>/dev/null ;;
+    eval)
+      mode=${x:-on}; eps=${y:-200}; ev=eval-$mode-$eps
+      python3 -m foarjax.rollout --ckpt "$run" --episodes "$eps" --batch "${BATCH:-$eps}" --reactive "$mode" \
+        --seed "${EVAL_SEED:-0}" --videos 0 --out "$run/$ev" --quiet > "$R/${ev}_$t-$p.log" 2>&1
+      log "eval rc=$?"; tail -24 "$R/${ev}_$t-$p.log"
+      mkdir -p "$R/$t-$p/$ev"; cp "$run/$ev/metrics.json" "$R/$t-$p/$ev/" 2>/dev/null
+      if [ "$t" = wipe ]; then
+        python3 experiments/eval_breakdown.py "$run/$ev/metrics.json" --out "$R/$t-$p/$ev/breakdown.json" \
+          > "$R/$t-$p/$ev/breakdown.md" 2>&1; cat "$R/$t-$p/$ev/breakdown.md"; fi ;;
+    curve)
+      eps=${x:-200}
+      python3 experiments/learning_curve.py "$run" --episodes "$eps" --batch "${BATCH:-$eps}" --seed "${EVAL_SEED:-0}" \
+        --out "$R/$t-$p/curve.json" > "$R/curve_$t-$p.log" 2>&1
+      log "curve rc=$?"; tail -12 "$R/curve_$t-$p.log" ;;
+    export)
+      rm -rf "exports/$t/$p-state"; mkdir -p "exports/$t"
+      python3 -m foarjax.export --ckpt "$run" --out "exports/$t/$p-state" > "$R/export_$t-$p.log" 2>&1
+      log "export rc=$?"; tail -3 "$R/export_$t-$p.log"
+      tar czf "export_${t}_$p.tgz" -C exports "$t/$p-state" ;;
+    *) log "unknown stage $st" ;;
+  esac
+  pack
+done
+log "all done"
