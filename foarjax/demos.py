@@ -347,6 +347,23 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     _xla_env.add_cpu_xla_flags()
     _xla_env.enable_compilation_cache()
+    from foarjax.common.interrupts import Interrupted, exit_code, raise_on_signals
+
+    try:
+        with raise_on_signals():
+            return _generate_and_report(args)
+    except Interrupted as err:
+        from foarjax.data.writer import META_FILE
+
+        if os.path.exists(os.path.join(args.out, META_FILE)):  # stopped while writing the previews
+            kept = f"the dataset in {args.out} is complete (its previews may be missing)"
+        else:
+            kept = f"no dataset written to {args.out} (the partial one was removed)"
+        print(f"foarjax.demos: {err}: {kept}", file=sys.stderr)
+        return exit_code(err.signum)
+
+
+def _generate_and_report(args) -> int:
     start = time.perf_counter()
     summary = generate(args)
     if not args.no_preview:

@@ -86,7 +86,6 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
                              tare_thresholds=not args.no_tare, steps_per_call=args.steps_per_call)
     task = ev.make_eval_task(trained, eval_cfg)
     out_dir = args.out or os.path.join(run_folder_of(ckpt), "eval_" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
-    os.makedirs(out_dir, exist_ok=True)
     log(f"evaluating {trained.policy_cfg.name} (step {trained.step}) on {trained.task}: {eval_cfg.episodes} episodes, "
         f"batch {eval_cfg.batch}, reactive {args.reactive}, disturbance {eval_cfg.disturbance} -> {out_dir}")
 
@@ -97,6 +96,7 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
             bar.update(min(eval_cfg.batch, eval_cfg.episodes - bar.n))
 
         result = ev.evaluate(task, trained, eval_cfg, progress=progress)
+    os.makedirs(out_dir, exist_ok=True)  # only now: an interrupted evaluation leaves no folder behind
     metrics = result["metrics"]
     summary = stats.summarize_metrics(metrics, seed=args.seed)
     reactive = ev.reactive_config(args.reactive)
@@ -131,11 +131,18 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     _xla_env.add_cpu_xla_flags()
     _xla_env.enable_compilation_cache()
+    from foarjax.common.interrupts import Interrupted, exit_code, raise_on_signals
+
     try:
-        output = evaluate_run(args)
+        with raise_on_signals():
+            output = evaluate_run(args)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except Interrupted as err:
+        print(f"foarjax.rollout: {err}: no metrics written (metrics.json is written once every episode has "
+              "run; the episodes done so far are discarded)", file=sys.stderr)
+        return exit_code(err.signum)
     print(output["table"])
     print(f"results in {output['out_dir']}: metrics.json, " + ", ".join(output["files"].values()))
     return 0

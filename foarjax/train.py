@@ -142,20 +142,30 @@ def main(argv: list[str] | None = None) -> int:
     parallel.initialize_distributed()
     _xla_env.enable_compilation_cache()
     from foarjax import run_artifacts, train_loop
+    from foarjax.common.interrupts import Interrupted, exit_code, raise_on_signals
 
     try:
-        changes = run_changes(args)
-        if args.resume:
-            run_dir = changes.pop("out_dir", None) or run_artifacts.latest_run()
-            cfgs = train_loop.resume_configs(run_dir, changes, args.overrides)
-        else:
-            cfgs = train_loop.resolve_configs(train_loop.RunConfig(**changes), args.overrides)
-        summary = train_loop.train(cfgs, resume=args.resume, progress=not args.quiet)
+        with raise_on_signals():  # before the loop (dataset, compilation) a signal stops at once
+            summary = _train(args, run_artifacts, train_loop)
     except ValueError as err:
         print(f"foarjax.train: {err}", file=sys.stderr)
         return 2
+    except Interrupted as err:
+        print(f"foarjax.train: {err}", file=sys.stderr)
+        return exit_code(err.signum)
     print(train_loop.summary_table(summary))
     return 0
+
+
+def _train(args, run_artifacts, train_loop) -> dict:
+    """Resolve or resume the configs and train (the loop handles SIGINT/SIGTERM itself: step, checkpoint)."""
+    changes = run_changes(args)
+    if args.resume:
+        run_dir = changes.pop("out_dir", None) or run_artifacts.latest_run()
+        cfgs = train_loop.resume_configs(run_dir, changes, args.overrides)
+    else:
+        cfgs = train_loop.resolve_configs(train_loop.RunConfig(**changes), args.overrides)
+    return train_loop.train(cfgs, resume=args.resume, progress=not args.quiet)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from foarjax.atomic_io import write_text_atomic
 from foarjax import parallel
 from foarjax import run_artifacts as artifacts
 from foarjax.checkpoint import list_checkpoints, load_checkpoint, save_checkpoint
+from foarjax.common.interrupts import Interrupted, StopRequests
 from foarjax.config import apply_overrides, to_dict
 from foarjax.data.pipeline import PipelineConfig
 from foarjax.policy import PolicyConfig, policy_preset
@@ -349,8 +350,9 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     forecast_done = run_cfg.fit_steps
     batch_warnings: list[str] = []
     fit, refit, refit_at, fit_cap = None, None, None, run_cfg.steps
+    interrupted, ckpt_path = None, None
     try:
-        with tqdm(total=run_cfg.steps, initial=first_step, unit="step", disable=not progress,
+        with StopRequests() as stop, tqdm(total=run_cfg.steps, initial=first_step, unit="step", disable=not progress,
                   desc=f"train {run_cfg.policy} on {run_cfg.task}") as bar:
             step = first_step
             while step < run_cfg.steps:
@@ -383,6 +385,8 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                         f"--train.warmup_steps={cfgs.train.warmup_steps} repeats this run")
                 bar.update(1)
                 last = step == run_cfg.steps
+                if stop.requested and not last:  # Ctrl-C / SIGTERM: this step is done; checkpoint it and stop
+                    last, interrupted = True, stop.signum
                 if step % run_cfg.log_every == 0 or last:
                     values = {k: float(v) for k, v in jax.device_get(metrics).items()}
                     now = time.perf_counter()
@@ -403,8 +407,10 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
                     bar.set_postfix(loss=f"{values['loss']:.4f}", samples_s=f"{rate:.1f}")
                 if last or (step % run_cfg.ckpt_every == 0
                             and time.perf_counter() - last_ckpt_time >= run_cfg.ckpt_min_s):
-                    save_train_state(run_dir, state, config, run_cfg.keep_last)
+                    ckpt_path = save_train_state(run_dir, state, config, run_cfg.keep_last)
                     last_ckpt_time = time.perf_counter()
+                if interrupted is not None:
+                    break
                 if stopped_at is not None:
                     log(f"time limit of {run_cfg.time_limit_s:.0f} s reached: stopped at step {step} of "
                         f"{run_cfg.steps} (continue with --resume)")
@@ -418,6 +424,12 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
         metrics_file.close()
     loop_end = time.perf_counter()
     plot_losses(paths.metrics, paths.loss_plot)
+    if interrupted is not None:
+        import signal
+
+        raise Interrupted(interrupted, f"interrupted by {signal.Signals(interrupted).name} at step {step} of "
+                                       f"{run_cfg.steps}: checkpoint {ckpt_path} written; continue with "
+                                       f"python -m foarjax.train --out {run_dir} --resume")
     last_step = stopped_at if stopped_at is not None else run_cfg.steps
     steady = None
     if last_step > first_step + 1:

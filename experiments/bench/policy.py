@@ -111,10 +111,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sample-repeats", type=int, default=100, help="0 skips the sampling latency")
     parser.add_argument("--sparse-points", type=int, nargs="*", default=[10_000, 50_000, 100_000])
     parser.add_argument("--sparse-batch", type=int, default=1)
+    parser.add_argument("--state-task", default="wipe", help="the task whose state size a state preset takes")
     parser.add_argument("--out", required=True, help="JSON output path")
     args = parser.parse_args(argv)
 
     cfg = dataclasses.replace(policy.policy_preset(args.preset, args.policy), compute_dtype=args.dtype)
+    if cfg.obs == "state":  # state observations: the task's state size, no cloud (no sparse-encoder rows)
+        from foarjax import sim
+        cfg = dataclasses.replace(cfg, state_dim=sim.make(args.state_task).state_dim)
+        args.sparse_points = []
     result = {"policy": args.policy, "preset": args.preset, "dtype": args.dtype,
               "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
               "jax": jax.__version__}

@@ -41,13 +41,18 @@ def synthetic_cloud(key, batch: int, num_points: int, valid_fraction: float = 0.
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3), static_argnames=("training",))
 def synthetic_batch(key, cfg: PolicyConfig, batch: int, num_points: int = 1024, *, training: bool = True) -> dict:
-    """A batch with every key any policy reads (plus ``action`` and ``contact`` when ``training``); jitted."""
+    """A batch with every key any policy of ``cfg.obs`` reads (plus ``action`` and ``contact`` when
+    ``training``); jitted."""
     k_cloud, k_ft, k_img, k_act, k_contact = jax.random.split(key, 5)
     xyz, rgb, mask = synthetic_cloud(k_cloud, batch, num_points)
     load = jnp.asarray([0.0, 0.0, -0.1, 0.01, 0.0, 0.0])
     ft = load + 0.05 * jax.random.normal(k_ft, (batch, cfg.ft_history, 6))
-    out = {"cloud_xyz": xyz, "cloud_rgb": rgb, "cloud_mask": mask, "ft": ft.astype(jnp.float32),
-           "image": jax.random.uniform(k_img, (batch, cfg.image_size, cfg.image_size, 3), jnp.float32)}
+    if cfg.obs == "state":  # a normalized state in [-1, 1] (cfg.state_dim entries) instead of cloud and image
+        out = {"state": jax.random.uniform(k_cloud, (batch, cfg.state_dim), jnp.float32, -1.0, 1.0),
+               "ft": ft.astype(jnp.float32)}
+    else:
+        out = {"cloud_xyz": xyz, "cloud_rgb": rgb, "cloud_mask": mask, "ft": ft.astype(jnp.float32),
+               "image": jax.random.uniform(k_img, (batch, cfg.image_size, cfg.image_size, 3), jnp.float32)}
     if training:
         out["action"] = synthetic_actions(k_act, batch, cfg.action_horizon, cfg.action_dim)
         out["contact"] = jax.random.bernoulli(k_contact, 0.5, (batch,)).astype(jnp.float32)

@@ -1,0 +1,1 @@
+"""Helpers every layer may use: no MuJoCo, nothing of the project above them."""
