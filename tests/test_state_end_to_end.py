@@ -113,3 +113,25 @@ def test_obs_mode_must_agree(tmp_path):
     assert resolved.pipeline.obs == "state" and resolved.policy.state_dim == sim.make(TASK).state_dim
     with pytest.raises(ValueError, match="spatial augmentation"):
         train_loop.resolve_configs(dataclasses.replace(cfg, obs="state"), ["pipeline.augment.spatial=True"])
+
+
+def test_learning_curve_over_the_checkpoints(state_runs, tmp_path):
+    """experiments/learning_curve.py: one point per checkpoint, on the same episode keys, score within [0, 1]."""
+    import importlib.util
+
+    _, full, _ = state_runs
+    path = os.path.join(os.path.dirname(__file__), "..", "experiments", "learning_curve.py")
+    spec = importlib.util.spec_from_file_location("learning_curve", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / "curve.json"
+    assert module.main([full["run_dir"], "--episodes", "2", "--batch", "2", "--max-steps", "9", "--seed", "1",
+                        "--out", str(out)]) == 0
+    result = json.load(open(out))
+    points = result["curves"][0]["points"]
+    assert [p["step"] for p in points] == [2, 4]  # every checkpoint (ckpt_every 2, 4 steps)
+    assert [p["samples"] for p in points] == [2 * 2, 4 * 2]  # step x the tiny preset's batch of 2
+    for p in points:
+        assert p["aggregate"]["score"]["n"] == 2 and 0.0 <= p["aggregate"]["score"]["mean"] <= 1.0
+    assert os.path.getsize(tmp_path / "curve.png") > 1000
+    assert module.main([full["run_dir"], "--steps", "3", "--out", str(out)]) == 2  # no checkpoint at step 3

@@ -1,5 +1,6 @@
 """MJX simulation: robot, sensors, tasks and experts. ``make(name, **overrides)`` builds a task."""
 
+from foarjax.sim._quiet_mjx import mjx  # noqa: F401  (first: imports MJX without its warp notices)
 from foarjax.sim.tasks import TASK_NAMES, make, register_task
 from foarjax.sim.tasks.base import State, Task
 
