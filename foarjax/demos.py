@@ -352,6 +352,9 @@ def main(argv=None) -> int:
     try:
         with raise_on_signals():
             return _generate_and_report(args)
+    except (FileExistsError, ValueError) as err:
+        print(f"foarjax.demos: {err}", file=sys.stderr)
+        return 2
     except Interrupted as err:
         from foarjax.data.writer import META_FILE
 

@@ -62,7 +62,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="training steps (default 150), or 'auto' with --time-limit: the schedule's length "
                              "fitted to the time limit at the measured step rate")
     parser.add_argument("--data", default=None, help="dataset folder (default data/<task>; generated if absent)")
-    parser.add_argument("--num-demos", type=int, default=None, help="episodes to generate if absent (default 8)")
+    parser.add_argument("--num-demos", type=int, default=None,
+                        help="episodes to generate if the dataset is absent (default 8; a --data folder other than "
+                             "the default is generated into only when this is given)")
     parser.add_argument("--out", default=None, help="run folder (default runs/<task>-<policy>-<preset>-<time>)")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out (default: the one in runs/LATEST) from its newest checkpoint")

@@ -36,6 +36,7 @@ from foarjax.train_inputs import make_loop_functions, schedule_on_mesh
 from foarjax.train_step import TrainConfig, TrainState, init_train_state, init_train_state_on_host
 
 DATA_ROOT = "data"
+DEFAULT_NUM_DEMOS = 8  # episodes generated when the default dataset folder is empty
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,8 +48,8 @@ class RunConfig:
     checkpoint and a line are also written at the last step); ckpt_min_s: a checkpoint due by steps is
     skipped if the last one is more recent than this (s; a GPU runs 50 steps in about a second, and each
     checkpoint costs 0.1-1 s); keep_last: checkpoints kept. data_dir:
-    dataset folder (default ``data/<task>``); if it holds no dataset, ``num_demos`` episodes are generated
-    there first, at ``demo_camera`` (W, H) resolution (None: the task's) and capped at ``demo_max_steps``
+    dataset folder (default ``data/<task>``); if it holds no dataset, ``num_demos`` episodes (None: 8) are
+    generated there first, into another folder than the default only when ``num_demos`` is given, at ``demo_camera`` (W, H) resolution (None: the task's) and capped at ``demo_max_steps``
     control steps (None: the task's). out_dir: the run folder (default ``runs/<task>-<policy>-<time>``).
     time_limit_s: wall-clock budget of the training loop (setup excluded); when a metric line finds it
     spent, the run checkpoints and stops early (``--resume`` continues it to ``steps``). fit_steps: with
@@ -71,7 +72,7 @@ class RunConfig:
     log_every: int = 10
     seed: int = 0
     data_dir: str | None = None
-    num_demos: int = 8
+    num_demos: int | None = None
     demo_camera: tuple[int, int] | None = None
     demo_max_steps: int | None = None
     out_dir: str | None = None
@@ -81,7 +82,7 @@ class RunConfig:
 
     def __post_init__(self):
         for name in ("steps", "ckpt_every", "keep_last", "log_every", "num_demos"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"run.{name} must be >= 1, got {getattr(self, name)}")
         if not self.ckpt_min_s >= 0:
             raise ValueError(f"run.ckpt_min_s must be >= 0 seconds, got {self.ckpt_min_s}")
@@ -181,10 +182,17 @@ def prepare_dataset(run_cfg: RunConfig, *, progress: bool = True, log=print, ren
 
     path = run_cfg.data_dir or os.path.join(DATA_ROOT, run_cfg.task)
     if not os.path.exists(os.path.join(path, META_FILE)):
-        if os.path.isdir(path) and os.listdir(path):
-            raise ValueError(f"{path} exists but holds no dataset ({META_FILE} missing); pass --data or remove it")
-        log(f"no dataset at {path}: generating {run_cfg.num_demos} {run_cfg.task} demonstrations first")
-        argv = ["--task", run_cfg.task, "--num", str(run_cfg.num_demos), "--out", path, "--seed", str(run_cfg.seed)]
+        if os.path.exists(path) and not (os.path.isdir(path) and not os.listdir(path)):
+            raise ValueError(f"{path} exists but holds no dataset ({META_FILE} missing); pass another --data or "
+                             "remove it")
+        if run_cfg.data_dir is not None and run_cfg.num_demos is None:  # a mistyped --data must not start minutes of work
+            raise ValueError(f"no dataset at {path}; make one with python -m foarjax.demos --task {run_cfg.task} "
+                             f"--out {path}, or pass --num-demos N to generate N episodes there first")
+        if os.path.isdir(path):  # an empty folder: the new dataset is moved into its place
+            os.rmdir(path)
+        num_demos = run_cfg.num_demos or DEFAULT_NUM_DEMOS
+        log(f"no dataset at {path}: generating {num_demos} {run_cfg.task} demonstrations first")
+        argv = ["--task", run_cfg.task, "--num", str(num_demos), "--out", path, "--seed", str(run_cfg.seed)]
         if run_cfg.demo_camera is not None:
             argv += ["--camera", "{}x{}".format(*run_cfg.demo_camera)]
         if run_cfg.demo_max_steps is not None:
