@@ -31,7 +31,6 @@ import numpy as np
 
 from foarjax import _xla_env
 
-TRAIN_FIELDS = ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat", "intrinsics", "cam_to_world")
 ERROR_NAMES = ("pos_first_mm", "pos_mean_mm", "rot_mean_deg", "width_mean_mm", "height_first_mm")
 
 
@@ -87,7 +86,10 @@ def open_loop_errors(trained, dataset, *, frames: int = 256, batch: int = 32, se
 
     if frames < 1 or batch < 1:
         raise ValueError(f"frames and batch must be >= 1, got {frames} and {batch}")
-    fields = [f for f in dataset.fields if f in TRAIN_FIELDS]
+    from foarjax.train_inputs import LOOP_FIELDS, STATE_LOOP_FIELDS
+
+    wanted = STATE_LOOP_FIELDS if trained.pipeline_cfg.obs == "state" else LOOP_FIELDS
+    fields = [f for f in dataset.fields if f in wanted]
     sampler = make_batch_sampler(load_to_device(dataset, fields), evaluation_pipeline(trained.pipeline_cfg),
                                  trained.norm_stats)
     chosen = spread_frames(jax.device_get(sampler.valid_frames), frames)

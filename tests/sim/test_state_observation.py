@@ -41,6 +41,10 @@ def test_layout_matches_the_mjx_state(task_and_state):
     np.testing.assert_allclose(parts["object_pos"], np.asarray(data.mocap_pos).reshape(-1), atol=1e-6)
     objects = [quat_to_matrix_np(q)[:2].reshape(-1) for q in np.asarray(data.mocap_quat)]
     np.testing.assert_allclose(parts["object_rot6d"], np.concatenate(objects), atol=1e-6)
+    tcp = np.asarray(data.site_xpos[task.robot.tcp_site], np.float64)
+    np.testing.assert_allclose(parts["tcp_in_tool_at_reset"], quat_to_matrix_np(tool[3:]).T @ (tcp - tool[:3]), atol=1e-5)
+    in_objects = [quat_to_matrix_np(q).T @ (tcp - p) for p, q in zip(np.asarray(data.mocap_pos), np.asarray(data.mocap_quat))]
+    np.testing.assert_allclose(parts["tcp_in_objects"], np.concatenate(in_objects), atol=1e-5)
     assert parts["object_pos"].size == 3 * task.mj_model.nmocap > 0
     np.testing.assert_allclose(parts["coarse_progress"], np.asarray(task.coarse_progress(state)), atol=0)
 

@@ -322,7 +322,8 @@ class Task:
             shape = jax.eval_shape(lambda: self.coarse_progress(self.reset(jax.random.PRNGKey(0)))).shape
             self._state_layout = (("tcp_pos", 3), ("tcp_rot6d", 6), ("gripper_width", 1), ("tool_pos_at_reset", 3),
                                   ("tool_rot6d_at_reset", 6), ("object_pos", 3 * num_mocap),
-                                  ("object_rot6d", 6 * num_mocap), ("coarse_progress", int(shape[0])))
+                                  ("object_rot6d", 6 * num_mocap), ("tcp_in_tool_at_reset", 3),
+                                  ("tcp_in_objects", 3 * num_mocap), ("coarse_progress", int(shape[0])))
         return self._state_layout
 
     @property
@@ -333,7 +334,9 @@ class Task:
     def observe_state(self, state: State) -> jnp.ndarray:
         """(state_dim,) float32 privileged low-dimensional scene state, world frame, m (``state_layout``):
         the measured TCP pose and finger opening, the tool's pose *at reset*, the current pose of every
-        posed object (the task's mocap bodies: board, cucumber, rack, pepper) and ``coarse_progress``.
+        posed object (the task's mocap bodies: board, cucumber, rack, pepper), the TCP position in the frame
+        of the tool's reset pose and in each object's frame (functions of the entries before them, given
+        because a grasp or a wipe needs exactly these differences to millimetres), and ``coarse_progress``.
 
         It never holds the tool's pose after a grasp (nor the grasp weld's offset), so where the tool sits
         in the hand (the grasp offset) stays hidden: finding it is what the F/T input is for.
@@ -341,10 +344,14 @@ class Task:
         pos, rot = robot_lib.tcp_pose(self.robot, state.data)
         width = robot_lib.gripper_width(self.robot, state.data)
         tool0 = state.info["tool_pose0"]
-        objects_rot = jax.vmap(lambda q: matrix_to_rotation_6d(quat_to_matrix(q)))(state.data.mocap_quat)
+        tool0_rot = quat_to_matrix(tool0[3:])
+        objects_rot = jax.vmap(quat_to_matrix)(state.data.mocap_quat)  # (K, 3, 3)
+        tcp_in_objects = jnp.einsum("kji,kj->ki", objects_rot, pos[None] - state.data.mocap_pos)
         return jnp.concatenate([pos, matrix_to_rotation_6d(rot), width[None], tool0[:3],
-                                matrix_to_rotation_6d(quat_to_matrix(tool0[3:])), state.data.mocap_pos.reshape(-1),
-                                objects_rot.reshape(-1), self.coarse_progress(state)]).astype(jnp.float32)
+                                matrix_to_rotation_6d(tool0_rot), state.data.mocap_pos.reshape(-1),
+                                jax.vmap(matrix_to_rotation_6d)(objects_rot).reshape(-1),
+                                tool0_rot.T @ (pos - tool0[:3]), tcp_in_objects.reshape(-1),
+                                self.coarse_progress(state)]).astype(jnp.float32)
 
     def metrics(self, state: State) -> dict:
         """Task metrics of ``state`` (dict of () arrays): score, success flags, progress."""
