@@ -3,8 +3,12 @@
 Layout of a run folder (``save_checkpoint`` keeps the newest ``keep`` of them)::
 
     <run>/ckpt_<step>/arrays.npz    every array under a readable path key, e.g. params/point_encoder/conv1/w
-    <run>/ckpt_<step>/tree.json     format version, step, the pytree structure, dtypes and the npz checksum
+    <run>/ckpt_<step>/arrays.1.npz  ... further shards when the arrays exceed ``max_file_bytes`` (15 MB)
+    <run>/ckpt_<step>/tree.json     format version, step, the pytree structure, dtypes, the shards' checksums
     <run>/ckpt_<step>/config.json   the resolved config (plain JSON)
+
+Shards keep every file at most ``max_file_bytes`` (an array larger than that gets a file of its own), so
+a checkpoint can travel where files are size-limited (a job's returned outputs, an attachment).
 
 A checkpoint is written into a temporary folder next to its final place and moved there with one
 ``os.replace``, so a crash never leaves a half-written ``ckpt_<step>``. Pytrees may nest dicts (string
@@ -29,6 +33,9 @@ import numpy as np
 
 FORMAT_VERSION = 1
 _CKPT_RE = re.compile(r"^ckpt_(\d+)$")
+MAX_FILE_BYTES = 15_000_000
+"""Default largest arrays file of a checkpoint (bytes)."""
+_NPZ_ENTRY_OVERHEAD = 512  # zip and npy headers per array, bytes (generous)
 
 
 class CheckpointError(ValueError):
@@ -127,13 +134,34 @@ def list_checkpoints(directory: str) -> list[tuple[int, str]]:
     return sorted(found)
 
 
+def shard_names(arrays: dict, max_file_bytes: int) -> list[list[str]]:
+    """The array names of each shard, in order, so that no shard exceeds ``max_file_bytes`` unless one
+    array alone does (it then gets a shard of its own)."""
+    shards, size = [[]], 0
+    for name, value in arrays.items():
+        nbytes = int(np.asarray(value).nbytes) + _NPZ_ENTRY_OVERHEAD
+        if shards[-1] and size + nbytes > max_file_bytes:
+            shards.append([])
+            size = 0
+        shards[-1].append(name)
+        size += nbytes
+    return shards
+
+
+def _shard_file(index: int) -> str:
+    return "arrays.npz" if index == 0 else f"arrays.{index}.npz"
+
+
 def save_checkpoint(directory: str, *, params, state, opt_state, step: int, rng, config: dict,
-                    extra: Any = None, keep: int = 3) -> str:
+                    extra: Any = None, keep: int = 3, max_file_bytes: int = MAX_FILE_BYTES) -> str:
     """Write ``<directory>/ckpt_<step>`` atomically and delete all but the newest ``keep``; returns its path.
 
     ``config``: a JSON-able dict (e.g. ``foarjax.config.to_dict`` of the run's configs); ``extra``: any
-    pytree of arrays (normalization statistics, data-loader state) or None.
+    pytree of arrays (normalization statistics, data-loader state) or None. The arrays are split over
+    files of at most ``max_file_bytes`` (see the module docstring).
     """
+    if max_file_bytes < 1:
+        raise CheckpointError(f"checkpoint: max_file_bytes must be >= 1, got {max_file_bytes}")
     if keep < 1:
         raise CheckpointError(f"checkpoint: keep must be >= 1, got {keep}")
     step = int(step)
@@ -150,13 +178,16 @@ def save_checkpoint(directory: str, *, params, state, opt_state, step: int, rng,
     final = os.path.join(directory, f"ckpt_{step}")
     tmp = tempfile.mkdtemp(prefix=f".tmp_ckpt_{step}_", dir=directory)
     try:
-        npz_path = os.path.join(tmp, "arrays.npz")
-        with open(npz_path, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
+        files = []
+        for index, names in enumerate(shard_names(arrays, max_file_bytes)):
+            npz_path = os.path.join(tmp, _shard_file(index))
+            with open(npz_path, "wb") as f:
+                np.savez(f, **{name: arrays[name] for name in names})
+                f.flush()
+                os.fsync(f.fileno())
+            files.append({"file": _shard_file(index), "sha256": _sha256(npz_path)})
         meta = {"format_version": FORMAT_VERSION, "step": step, "structure": structure, "dtypes": dtypes,
-                "arrays_sha256": _sha256(npz_path)}
+                "arrays_files": files}
         with open(os.path.join(tmp, "tree.json"), "w") as f:
             json.dump(meta, f)
         with open(os.path.join(tmp, "config.json"), "w") as f:
@@ -225,19 +256,23 @@ def load_checkpoint(directory: str, *, like: dict | None = None, step: int | Non
     if version != FORMAT_VERSION:
         raise CheckpointError(f"checkpoint: {path} has format version {version!r}; this foarjax reads "
                               f"version {FORMAT_VERSION}")
-    npz_path = os.path.join(path, "arrays.npz")
-    if not os.path.exists(npz_path):
-        raise CheckpointError(f"checkpoint: {path} is incomplete: arrays.npz is missing")
-    if _sha256(npz_path) != meta["arrays_sha256"]:
-        raise CheckpointError(f"checkpoint: {npz_path} is truncated or corrupt (checksum mismatch)")
-    try:
-        with np.load(npz_path, allow_pickle=False) as npz:
-            arrays = {k: npz[k] for k in npz.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
-        raise CheckpointError(f"checkpoint: {npz_path} is truncated or corrupt: {err}") from err
+    # checkpoints written before sharding name one file by its checksum alone
+    files = meta.get("arrays_files") or [{"file": "arrays.npz", "sha256": meta.get("arrays_sha256")}]
+    arrays = {}
+    for entry in files:
+        npz_path = os.path.join(path, entry["file"])
+        if not os.path.exists(npz_path):
+            raise CheckpointError(f"checkpoint: {path} is incomplete: {entry['file']} is missing")
+        if _sha256(npz_path) != entry["sha256"]:
+            raise CheckpointError(f"checkpoint: {npz_path} is truncated or corrupt (checksum mismatch)")
+        try:
+            with np.load(npz_path, allow_pickle=False) as npz:
+                arrays.update({k: npz[k] for k in npz.files})
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as err:
+            raise CheckpointError(f"checkpoint: {npz_path} is truncated or corrupt: {err}") from err
     missing = sorted(set(meta["dtypes"]) - set(arrays))
     if missing:
-        raise CheckpointError(f"checkpoint: {npz_path} lacks {len(missing)} array(s), e.g. {missing[:3]}")
+        raise CheckpointError(f"checkpoint: {path} lacks {len(missing)} array(s), e.g. {missing[:3]}")
     tree = {k: _decode(v, arrays, meta["dtypes"]) for k, v in meta["structure"].items()}
     for name, want in (like or {}).items():
         if name not in tree:

@@ -156,7 +156,7 @@ def resume_configs(run_dir: str, run_changes: dict | None = None,
 
 def _preset_batch(preset: str) -> dict:
     # Paper: batch 240 on one GPU. The CPU presets trade batch for steps so the default run fits minutes.
-    return {"batch_size": {"paper": 240, "small": 8, "tiny": 2, "state": 64}.get(preset, 8)}
+    return {"batch_size": {"paper": 240, "small": 8, "tiny": 2, "compact": 64, "state": 64}.get(preset, 8)}
 
 
 def check_pipeline_matches(pipeline: PipelineConfig, policy_cfg: PolicyConfig) -> None:

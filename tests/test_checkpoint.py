@@ -87,7 +87,7 @@ def test_truncated_npz(tmp_path):
         checkpoint.load_checkpoint(path)
     # Corrupt zip with a matching checksum still gets a clear error.
     meta = json.load(open(os.path.join(path, "tree.json")))
-    meta["arrays_sha256"] = checkpoint._sha256(npz)
+    meta["arrays_files"][0]["sha256"] = checkpoint._sha256(npz)
     json.dump(meta, open(os.path.join(path, "tree.json"), "w"))
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
         checkpoint.load_checkpoint(path)
@@ -100,7 +100,7 @@ def test_missing_array_key(tmp_path):
         arrays = {k: f[k] for k in f.files if k != "params/point_encoder/conv1/w"}
     np.savez(npz, **arrays)
     meta = json.load(open(os.path.join(path, "tree.json")))
-    meta["arrays_sha256"] = checkpoint._sha256(npz)
+    meta["arrays_files"][0]["sha256"] = checkpoint._sha256(npz)
     json.dump(meta, open(os.path.join(path, "tree.json"), "w"))
     with pytest.raises(CheckpointError, match="lacks 1 array"):
         checkpoint.load_checkpoint(path)
@@ -137,3 +137,41 @@ def test_bad_inputs_on_save(tmp_path):
         checkpoint.save_checkpoint(str(tmp_path), params={}, state=None, opt_state=None, step=0, rng=None,
                                    config={"x": object()})
     assert checkpoint.list_checkpoints(str(tmp_path)) == []
+
+
+def test_sharded_files_stay_under_the_limit_and_round_trip(tmp_path):
+    limit = 1500  # bytes: the 27x6x4 float32 weight (2.6 kB) gets a file of its own, the rest pack together
+    path = _save(tmp_path, max_file_bytes=limit)
+    files = sorted(f for f in os.listdir(path) if f.endswith(".npz"))
+    assert len(files) >= 3 and files[0] == "arrays.1.npz" and "arrays.npz" in files
+    meta = json.load(open(os.path.join(path, "tree.json")))
+    assert [e["file"] for e in meta["arrays_files"]] == ["arrays.npz"] + [f"arrays.{i}.npz" for i in range(1, len(files))]
+    weight_bytes = 27 * 6 * 4 * 4
+    for name in files:
+        size = os.path.getsize(os.path.join(path, name))
+        with np.load(os.path.join(path, name)) as npz:
+            alone = len(npz.files) == 1
+        assert size <= limit or (alone and size < weight_bytes + 1000), (name, size)
+    loaded = checkpoint.load_checkpoint(path)
+    params, state, opt_state = _tree()
+    _assert_trees_equal((loaded.params, loaded.opt_state), (params, opt_state))
+    os.remove(os.path.join(path, files[-1]))
+    with pytest.raises(CheckpointError, match=f"incomplete: {files[-1]} is missing"):
+        checkpoint.load_checkpoint(path)
+
+
+def test_shard_names_pack_greedily():
+    arrays = {"a": np.zeros(100, np.uint8), "b": np.zeros(100, np.uint8), "c": np.zeros(5000, np.uint8),
+              "d": np.zeros(10, np.uint8)}
+    # 512 bytes of headers are counted per array: a+b = 1224 fit 1300, c is alone, d follows it into a new file
+    assert checkpoint.shard_names(arrays, 1300) == [["a", "b"], ["c"], ["d"]]
+    assert checkpoint.shard_names(arrays, 10**6) == [["a", "b", "c", "d"]]
+
+
+def test_a_checkpoint_of_the_single_file_format_still_loads(tmp_path):
+    path = _save(tmp_path)
+    meta = json.load(open(os.path.join(path, "tree.json")))
+    meta["arrays_sha256"] = meta.pop("arrays_files")[0]["sha256"]  # as written before shards existed
+    json.dump(meta, open(os.path.join(path, "tree.json"), "w"))
+    params, _, _ = _tree()
+    _assert_trees_equal(checkpoint.load_checkpoint(path).params, params)

@@ -135,3 +135,25 @@ def test_learning_curve_over_the_checkpoints(state_runs, tmp_path):
         assert p["aggregate"]["score"]["n"] == 2 and 0.0 <= p["aggregate"]["score"]["mean"] <= 1.0
     assert os.path.getsize(tmp_path / "curve.png") > 1000
     assert module.main([full["run_dir"], "--steps", "3", "--out", str(out)]) == 2  # no checkpoint at step 3
+
+
+def test_a_run_carried_to_a_new_folder_resumes_exactly(state_runs, tmp_path):
+    """Save at step 2, copy only config.json and the checkpoint's files to a new folder (what a job that
+    outlives its machine carries), resume there to step 4: the weights equal the uninterrupted run's."""
+    tmp, full, _ = state_runs
+    first = train_loop.RunConfig(task=TASK, policy=POLICY, preset="tiny", obs="state", steps=STEPS // 2,
+                                 ckpt_every=2, ckpt_min_s=0.0, log_every=1, seed=5, data_dir=str(tmp / "data"),
+                                 out_dir=str(tmp_path / "here"))
+    train_loop.train(train_loop.resolve_configs(first, [f"train.total_steps={STEPS}"]), progress=False,
+                     log=lambda *_: None)
+    there = tmp_path / "there"
+    (there / "checkpoints" / "ckpt_2").mkdir(parents=True)
+    shutil.copy(tmp_path / "here" / "config.json", there / "config.json")
+    for name in os.listdir(tmp_path / "here" / "checkpoints" / "ckpt_2"):
+        shutil.copy(tmp_path / "here" / "checkpoints" / "ckpt_2" / name, there / "checkpoints" / "ckpt_2" / name)
+    train_loop.train(train_loop.resume_configs(str(there), {"steps": STEPS}), resume=True, progress=False,
+                     log=lambda *_: None)
+    a, b = load_trained_policy(full["run_dir"]), load_trained_policy(str(there))
+    assert b.step == STEPS
+    for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

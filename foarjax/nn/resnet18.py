@@ -35,6 +35,7 @@ class ResNet18Config:
 
     norm: Literal["group", "batch"] = "group"
     group_norm_groups: Optional[int] = None
+    widths: tuple[int, int, int, int] = STAGE_CHANNELS  # stage widths; the stem has widths[0] channels
     in_channels: int = 3
     bn_momentum: float = 0.1
     imagenet_normalize: bool = True
@@ -42,13 +43,23 @@ class ResNet18Config:
     def __post_init__(self):
         if self.norm not in ("group", "batch"):
             raise ValueError(f"ResNet18Config: norm must be 'group' or 'batch', got {self.norm!r}")
-        if self.group_norm_groups is not None and any(c % self.group_norm_groups for c in STAGE_CHANNELS):
+        if len(self.widths) != 4 or min(self.widths) < 1:
+            raise ValueError(f"ResNet18Config: widths must be 4 positive stage widths, got {self.widths}")
+        if self.norm == "group" and self.group_norm_groups is None and any(c % 16 for c in self.widths):
+            raise ValueError(f"ResNet18Config: with GroupNorm of width // 16 groups every stage width must be a "
+                             f"multiple of 16, got {self.widths}")
+        if self.group_norm_groups is not None and any(c % self.group_norm_groups for c in self.widths):
             raise ValueError(f"ResNet18Config: group_norm_groups={self.group_norm_groups} must divide "
-                             f"every stage width {STAGE_CHANNELS}")
+                             f"every stage width {self.widths}")
         if self.in_channels <= 0:
             raise ValueError(f"ResNet18Config: in_channels must be positive, got {self.in_channels}")
         if self.imagenet_normalize and self.in_channels != 3:
             raise ValueError("ResNet18Config: imagenet_normalize needs in_channels=3")
+
+    @property
+    def feature_dim(self) -> int:
+        """Width of the pooled feature (512 for torchvision's ResNet18)."""
+        return self.widths[-1]
 
 
 def _groups(cfg: ResNet18Config, channels: int) -> int:
@@ -91,12 +102,12 @@ def _drop_empty(tree: dict) -> dict:
 
 def init_resnet18(key, cfg: ResNet18Config) -> tuple[dict, dict]:
     """-> (params, state); torchvision init (conv kaiming-normal fan_out, norm scale 1 / bias 0)."""
-    keys = jax.random.split(key, 1 + 2 * len(STAGE_CHANNELS))
+    keys = jax.random.split(key, 1 + 2 * len(cfg.widths))
     params, state = {}, {}
-    params["conv1"] = init_conv2d(keys[0], cfg.in_channels, 64, 7, bias=False, w_init="he_fan_out")
-    params["norm1"], state["norm1"] = _init_norm(cfg, 64)
-    c_in = 64
-    for stage, c_out in enumerate(STAGE_CHANNELS):
+    params["conv1"] = init_conv2d(keys[0], cfg.in_channels, cfg.widths[0], 7, bias=False, w_init="he_fan_out")
+    params["norm1"], state["norm1"] = _init_norm(cfg, cfg.widths[0])
+    c_in = cfg.widths[0]
+    for stage, c_out in enumerate(cfg.widths):
         layer_params, layer_state = {}, {}
         for block in range(2):
             stride = 2 if stage > 0 and block == 0 else 1
@@ -142,7 +153,8 @@ def _max_pool_3x3_s2(x: jax.Array) -> jax.Array:
 
 def resnet18(params: dict, state: dict, cfg: ResNet18Config, images: jax.Array, *,
              train: bool) -> tuple[jax.Array, dict]:
-    """images (B, H, W, in_channels) float (RGB in [0, 1] when imagenet_normalize) -> (features (B, 512), state).
+    """images (B, H, W, in_channels) float (RGB in [0, 1] when imagenet_normalize) -> (features (B,
+    cfg.feature_dim), state).
 
     With BatchNorm, ``train`` selects batch statistics and returns the updated running stats;
     with GroupNorm the state is {} and ``train`` has no effect. Runs in the images' dtype.
@@ -156,7 +168,7 @@ def resnet18(params: dict, state: dict, cfg: ResNet18Config, images: jax.Array, 
     new_state: dict = {}
     x = relu(_norm(cfg, params, state, "norm1", conv2d(params["conv1"], x, stride=2, padding=3), train, new_state))
     x = _max_pool_3x3_s2(x)
-    for stage in range(len(STAGE_CHANNELS)):
+    for stage in range(len(cfg.widths)):
         name = f"layer{stage + 1}"
         layer_state: dict = {}
         for block in range(2):

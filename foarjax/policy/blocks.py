@@ -104,7 +104,7 @@ def init_contact_predictor(key, cfg: PolicyConfig) -> tuple[dict, dict]:
     widths = cfg.predictor_force_widths
     params = {"image_encoder": image_params,
               "force_mlp": init_mlp(key_ft, cfg.ft_tokens * 6, widths, layer_norm_each=False),
-              "head": init_dense(key_head, 512 + widths[-1], 1)}
+              "head": init_dense(key_head, cfg.image_encoder.feature_dim + widths[-1], 1)}
     return params, {"image_encoder": image_state}
 
 

@@ -148,6 +148,21 @@ def tiny(name: str = "foar") -> PolicyConfig:
                         head_step_embed_dim=16, head_down_dims=(16, 32), head_kernel_size=3)
 
 
+def compact(name: str = "foar") -> PolicyConfig:
+    """``small``'s architecture at widths whose whole training state (params, AdamW moments, EMA) stays under
+    56 MB for every policy (FoAR 3.38 M parameters, about 54 MB), so a run moves between machines as files
+    of at most 15 MB: ``python -m foarjax.train --task wipe --preset compact --train.ema=True`` on one GPU."""
+    # d_model 96: the sparse 3-D PE needs even per-axis widths (32/32/32); ResNet18 widths multiples of 16
+    return PolicyConfig(name=name,
+                        point_encoder=dataclasses.replace(sparse_encoder_preset("small"), planes=(32, 32, 64, 96),
+                                                          out_channels=96),
+                        transformer=TransformerConfig(d_model=96, num_heads=4, num_encoder_layers=2,
+                                                      num_decoder_layers=1, dim_feedforward=384, dropout=0.1),
+                        force_mlp_widths=(64, 96), image_size=96,
+                        image_encoder=ResNet18Config(widths=(16, 32, 64, 96)), predictor_force_widths=(64, 64),
+                        head_step_embed_dim=64, head_down_dims=(64, 128))
+
+
 def state(name: str = "foar") -> PolicyConfig:
     """State observations on a 2-core CPU (the force study of docs/results.md): ``python -m foarjax.train
     --task wipe --preset state --num-demos 50 --steps 6000``. The state MLP replaces the point branch; the F/T
@@ -161,7 +176,7 @@ def state(name: str = "foar") -> PolicyConfig:
                         state_encoder_widths=(256, 256), head_step_embed_dim=64, head_down_dims=(64, 128))
 
 
-PRESETS = {"paper": paper, "small": small, "tiny": tiny, "state": state}
+PRESETS = {"paper": paper, "small": small, "tiny": tiny, "compact": compact, "state": state}
 
 
 def policy_preset(preset: str, name: str = "foar") -> PolicyConfig:

@@ -1,7 +1,7 @@
 """Diffusion Policy: ResNet18 (GroupNorm, from scratch) on the global RGB image + the same UNet head.
 
 As in RISE/FoAR there is no proprioception input; phi is reported as 0. With state observations
-(``cfg.obs == "state"``) an MLP over the state replaces the ResNet18 (the same 512-wide feature): the
+(``cfg.obs == "state"``) an MLP over the state replaces the ResNet18 (a feature of the same width): the
 architecture of RISE's state mode with a wider feature.
 """
 
@@ -17,16 +17,13 @@ from foarjax.policy.core import Encoding, Policy
 
 def init_encoder(key, cfg: PolicyConfig) -> tuple[dict, dict]:
     if cfg.obs == "state":
-        return {"state_encoder": blocks.init_state_encoder(key, cfg, STATE_FEATURE_WIDTH)}, {}
+        return {"state_encoder": blocks.init_state_encoder(key, cfg, cfg.image_encoder.feature_dim)}, {}
     params, state = init_resnet18(key, cfg.image_encoder)
     return {"image_encoder": params}, {"image_encoder": state}
 
 
-STATE_FEATURE_WIDTH = 512  # the ResNet18's feature width, kept for the state MLP
-
-
 def cond_dim(cfg: PolicyConfig) -> int:
-    return STATE_FEATURE_WIDTH
+    return cfg.image_encoder.feature_dim  # the ResNet18's feature, or the state MLP's of the same width
 
 
 def encode(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
