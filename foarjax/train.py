@@ -54,7 +54,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--policy", default=None, help="foar (default), rise, force_token, force_concat, "
                                                          "foar_3dcls, foar_mlp, foar_detect or dp")
     parser.add_argument("--preset", default=None,
-                        help="network sizes: paper, small (default), tiny, state (state observations on a CPU)")
+                        help="network sizes: paper, small (default), tiny, compact (training state under 56 MB), "
+                             "state (state observations on a CPU)")
     parser.add_argument("--obs", default=None, choices=("pointcloud", "state"),
                         help="observations: pointcloud (the paper) or state (privileged scene state, no camera); "
                              "default: the preset's")

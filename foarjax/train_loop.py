@@ -304,8 +304,11 @@ def train(cfgs: RunConfigs, *, resume: bool = False, progress: bool = True, log=
     paths = artifacts.run_paths(run_dir)
     if resume:
         saved = artifacts.read_run_config(run_dir)
-        for section in ("policy", "pipeline", "train"):
-            if saved[section] != to_dict(getattr(cfgs, section)):
+        classes = {"policy": PolicyConfig, "pipeline": PipelineConfig, "train": TrainConfig}
+        for section, cls in classes.items():
+            # read back through today's dataclass, so that fields added since the run started take their
+            # defaults instead of refusing the resume
+            if to_dict(artifacts.config_from_json(cls, saved[section])) != to_dict(getattr(cfgs, section)):
                 raise ValueError(f"--resume: the {section} config differs from the one saved in {paths.config}; "
                                  "resume without changing it (or start a new run)")
     elif os.path.exists(paths.config):

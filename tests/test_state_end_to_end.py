@@ -157,3 +157,16 @@ def test_a_run_carried_to_a_new_folder_resumes_exactly(state_runs, tmp_path):
     assert b.step == STEPS
     for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_a_run_saved_before_a_config_field_existed_still_resumes(state_runs, tmp_path):
+    """A config.json without a field added later (its default is what the run used) does not block --resume."""
+    _, full, _ = state_runs
+    old = tmp_path / "old-run"
+    shutil.copytree(full["run_dir"], old)
+    config = json.load(open(old / "config.json"))
+    del config["policy"]["state_encoder_widths"]  # as a run from before the field (its default is the one used)
+    json.dump(config, open(old / "config.json", "w"))
+    summary = train_loop.train(train_loop.resume_configs(str(old), {"steps": STEPS}), resume=True, progress=False,
+                               log=lambda *_: None)
+    assert summary["steps"] == STEPS
