@@ -15,7 +15,8 @@
 #   | curve:T:P[:E] (experiments/learning_curve.py over the run's checkpoints, E episodes per point, default 200)
 #   | export:T:P (python -m foarjax.export into exports/T/P-state, packed as export_T_P.tgz)
 # env: RESULTS, PACK, LIMIT (s, the job's budget, default 600), STEPS (default 6000), TL (train time limit, s,
-#   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes).
+#   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes),
+#   TRAIN_ARGS (more train flags, e.g. "--train.batch_size=256 --policy.head_down_dims=(128,256)").
 set -u
 T0=$(date +%s); LIMIT=${LIMIT:-600}
 R=${RESULTS:-results}; PACK=${PACK:-$R.tgz}; mkdir -p "$R"
@@ -45,7 +46,8 @@ for st in "$@"; do
       elif [ -d "$run/checkpoints" ]; then log "run $run exists, reused"; else
         python3 -m foarjax.train --task "$t" --policy "$p" --preset state --steps "${x:-${STEPS:-6000}}" \
           --data "data/$t-state" --out "$run" --train.ema=True --ckpt-every 1000 --ckpt-min-seconds 0 \
-          --run.keep_last=20 --log-every 100 --time-limit "${TL:-240}" --seed 0 --quiet > "$R/train_$t-$p.log" 2>&1
+          --run.keep_last=20 --log-every 100 --time-limit "${TL:-240}" --seed 0 --quiet ${TRAIN_ARGS:-} \
+          > "$R/train_$t-$p.log" 2>&1
         log "train rc=$?"; fi
       tail -12 "$R/train_$t-$p.log"
       mkdir -p "$R/$t-$p"; cp "$run/config.json" "$run/metrics.jsonl" "$run/loss.png" "$R/$t-$p/" 2>/dev/null ;;
