@@ -7,7 +7,8 @@ For each run, every checkpoint in ``<run>/checkpoints`` (or the ones named by ``
 the same episode keys (``--seed``; key i of ``split(PRNGKey(seed), episodes)``, as ``foarjax.rollout``) with
 reactive control ``--reactive``. The closed loop is compiled once per run: every checkpoint of a run has
 the same shapes, so only the weights change between points. Samples seen = step x the run's batch size.
-Writes JSON (per point: step, samples, the aggregate metrics with 95 % confidence intervals) atomically and
+Writes JSON (per point: step, samples, the aggregate metrics with 95 % confidence intervals and the
+per-episode metrics, so experiments/eval_breakdown.py-style splits can be made from it) atomically and
 one plot (score with its interval per run), and prints a table.
 """
 
@@ -71,7 +72,8 @@ def run_curve(run_dir: str, args, log=print) -> dict:
         run_s = time.perf_counter() - start
         metrics = {k: np.concatenate([p[k] for p in parts])[:eval_cfg.episodes] for k in parts[0]}
         aggregate = stats.summarize_metrics(metrics, seed=args.seed)
-        points.append({"step": step, "samples": step * batch_size, "aggregate": aggregate, "run_s": run_s})
+        points.append({"step": step, "samples": step * batch_size, "aggregate": aggregate, "run_s": run_s,
+                       "per_episode": {k: np.asarray(v).tolist() for k, v in metrics.items()}})
         score = aggregate["score"]
         log(f"{os.path.basename(os.path.normpath(run_dir))} step {step}: score {score['mean']:.3f} "
             f"[{score['ci_low']:.3f}, {score['ci_high']:.3f}] ({run_s:.0f} s)")
