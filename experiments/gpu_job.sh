@@ -16,17 +16,7 @@
 #   EVAL_ARGS (more rollout flags); TL (train time limit, s, default 200; a run it cuts short continues with RESUME=1 in a later call on the
 #   same machine, e.g. RESUME=1 bash experiments/gpu_job.sh train:foar:8145 eval:foar); EPS (eval episodes, 200); OL_FRAMES (256);
 #   SIM_TASKS, SIM_ENVS, SIM_START, SIM_CENVS (bench_sim / sim_contact); BP_LIMIT (bench_policy_b240 cap, s)
-set -u
-T0=$(date +%s); LIMIT=${LIMIT:-600}
-R=${RESULTS:-results}; PACK=${PACK:-$R.tgz}; mkdir -p "$R"
-left() { echo $((LIMIT - ($(date +%s) - T0))); }
-pack() { tar czf "$PACK.tmp" -C "$R" . && mv "$PACK.tmp" "$PACK"; }
-log() { echo "[job $(( $(date +%s) - T0 ))s] $*"; }
-export PYTHONUNBUFFERED=1 PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
-
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/gpu.txt" 2>/dev/null
-python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)" \
-  | tee -a "$R/gpu.txt"
+source "$(dirname "$0")/job_setup.sh"
 
 for st in "$@"; do
   log "stage $st (left $(left) s)"

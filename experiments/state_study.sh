@@ -17,17 +17,7 @@
 # env: RESULTS, PACK, LIMIT (s, the job's budget, default 600), STEPS (default 6000), TL (train time limit, s,
 #   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes),
 #   TRAIN_ARGS (more train flags, e.g. "--train.batch_size=256 --policy.head_down_dims=(128,256)").
-set -u
-T0=$(date +%s); LIMIT=${LIMIT:-600}
-R=${RESULTS:-results}; PACK=${PACK:-$R.tgz}; mkdir -p "$R"
-left() { echo $((LIMIT - ($(date +%s) - T0))); }
-pack() { tar czf "$PACK.tmp" -C "$R" . && mv "$PACK.tmp" "$PACK"; }
-log() { echo "[job $(( $(date +%s) - T0 ))s] $*"; }
-export PYTHONUNBUFFERED=1 PYTHONPATH=${PYTHONPATH:+$PYTHONPATH:}$PWD
-
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$R/device.txt" 2>/dev/null
-python3 -c "import jax, mujoco; print('jax', jax.__version__, jax.devices(), 'mujoco', mujoco.__version__)" \
-  | tee -a "$R/device.txt"
+source "$(dirname "$0")/job_setup.sh"
 
 for st in "$@"; do
   log "stage $st (left $(left) s)"
