@@ -13,7 +13,9 @@
 #   | eval:T:P[:MODE[:E]] (rollout --reactive MODE (default on), E episodes (default 200), --seed EVAL_SEED,
 #     into runs/T-P-state/eval-MODE-E; then experiments/eval_breakdown.py for wipe)
 #   | curve:T:P[:E] (experiments/learning_curve.py over the run's checkpoints, E episodes per point, default 200)
-#   | export:T:P (python -m foarjax.export into exports/T/P-state, packed as export_T_P.tgz)
+#   | export:T:P (python -m foarjax.export into exports/T/P-state, packed as export_T_P.tgz, cut into parts
+#     export_T_P.tgz.NN of 15 MB when larger: `cat export_T_P.tgz.* | tar xz` joins them)
+#   | bench:T:P[:B] (experiments/bench/policy.py, preset state, train batch B (default 256), into $R/bench_T_P.json)
 # env: RESULTS, PACK, LIMIT (s, the job's budget, default 600), STEPS (default 6000), TL (train time limit, s,
 #   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes),
 #   TRAIN_ARGS (more train flags, e.g. "--train.batch_size=256 --policy.head_down_dims=(128,256)").
@@ -59,7 +61,13 @@ for st in "$@"; do
       rm -rf "exports/$t/$p-state"; mkdir -p "exports/$t"
       python3 -m foarjax.export --ckpt "$run" --out "exports/$t/$p-state" > "$R/export_$t-$p.log" 2>&1
       log "export rc=$?"; tail -3 "$R/export_$t-$p.log"
-      tar czf "export_${t}_$p.tgz" -C exports "$t/$p-state" ;;
+      tar czf "export_${t}_$p.tgz" -C exports "$t/$p-state"
+      if [ "$(stat -c %s "export_${t}_$p.tgz")" -gt 15000000 ]; then
+        split -b 15000000 -d "export_${t}_$p.tgz" "export_${t}_$p.tgz." && rm "export_${t}_$p.tgz"; fi ;;
+    bench)
+      python3 experiments/bench/policy.py --policy "$p" --preset state --state-task "$t" --batch "${x:-256}" \
+        --sample-repeats 50 --out "$R/bench_${t}_$p.json" > "$R/bench_$t-$p.log" 2>&1
+      log "bench rc=$?"; tail -8 "$R/bench_$t-$p.log" ;;
     *) log "unknown stage $st" ;;
   esac
   pack

@@ -167,13 +167,13 @@ def state(name: str = "foar") -> PolicyConfig:
     """State observations on a 2-core CPU (the force study of docs/results.md): ``python -m foarjax.train
     --task wipe --preset state --num-demos 50 --steps 6000``. The state MLP replaces the point branch; the F/T
     transformer (d 128, 2 + 1 layers) sees the 200-sample history at 10 Hz (20 tokens); the head's widths
-    are a quarter of the paper's (64, 128), which nearly halves the FoAR step on the CPU."""
+    are half the paper's (128, 256): with (64, 128) RISE-state scored 0.142 against 0.340 (docs/results.md)."""
     return PolicyConfig(name=name, obs="state",
                         transformer=TransformerConfig(d_model=128, num_heads=4, num_encoder_layers=2,
                                                       num_decoder_layers=1, dim_feedforward=512, dropout=0.1),
                         point_encoder=dataclasses.replace(sparse_encoder_preset("tiny"), out_channels=128),
                         force_mlp_widths=(64, 128), ft_rate_hz=10, predictor_force_widths=(128, 128),
-                        state_encoder_widths=(256, 256), head_step_embed_dim=64, head_down_dims=(64, 128))
+                        state_encoder_widths=(256, 256), head_step_embed_dim=64, head_down_dims=(128, 256))
 
 
 PRESETS = {"paper": paper, "small": small, "tiny": tiny, "compact": compact, "state": state}
