@@ -27,11 +27,13 @@ import foarjax  # noqa: F401  (sets the MJX CPU XLA flags before jax is imported
 import jax
 import numpy as np
 
-from foarjax import _xla_env, stats
-from foarjax import evaluate as ev
-from foarjax import run_artifacts as artifacts
-from foarjax import train_loop
-from foarjax.atomic_io import write_json_atomic, write_text_atomic
+from foarjax import _xla_env
+
+from foarjax.evaluation import stats
+from foarjax.evaluation import closed_loop as ev
+from foarjax.runs import artifacts
+from foarjax.training import loop as train_loop
+from foarjax.common.atomic_io import write_json_atomic, write_text_atomic
 from foarjax.demos import parse_resolution
 
 TABLE_METRICS = ("score", "success", "asr_grasp")
@@ -98,7 +100,7 @@ def open_loop_summary(args, run_dir: str) -> dict | None:
     """``foarjax.openloop``'s aggregates of the trained policy on ``--openloop-data`` (or its training data)."""
     if args.openloop_frames <= 0:
         return None
-    from foarjax import openloop
+    from foarjax.evaluation import open_loop as openloop
     from foarjax.data import open_dataset
 
     trained = artifacts.load_trained_policy(run_dir)

@@ -24,13 +24,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax import diffusion
+from foarjax.policy import diffusion
 from foarjax import policy as policy_lib
-from foarjax.atomic_io import save_figure_atomic, write_json_atomic
+from foarjax.common.atomic_io import save_figure_atomic, write_json_atomic
 from foarjax.policy.core import cast_floats
 from foarjax.policy.head import denoiser
 from foarjax.policy.synthetic import synthetic_batch
-from foarjax.train_step import TrainConfig, init_train_state, make_train_step
+from foarjax.training.step import TrainConfig, init_train_state, make_train_step
 
 
 def train_overfit(steps: int, seed: int):

@@ -95,7 +95,7 @@ def main(argv=None) -> int:
             return 2
         print(format_markdown(path, results[path]) + "\n")
     if args.out:
-        from foarjax.atomic_io import write_json_atomic
+        from foarjax.common.atomic_io import write_json_atomic
         write_json_atomic(args.out, results)
     return 0
 

@@ -24,9 +24,9 @@ import jax
 import numpy as np
 
 import foarjax.sim as sim
-from foarjax.atomic_io import save_figure_atomic, write_json_atomic
+from foarjax.common.atomic_io import save_figure_atomic, write_json_atomic
 from foarjax.sim.rollout import collect_expert_episodes, keys_from_seeds, make_collector
-from foarjax.stats import wilson_interval
+from foarjax.evaluation.stats import wilson_interval
 
 AXES = ("x along handle", "y across handle", "z up")
 OUTCOMES = ("grasp", "stop_before_grasp", "success")

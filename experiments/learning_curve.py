@@ -25,8 +25,8 @@ from foarjax import _xla_env
 
 def checkpoint_steps(run_dir: str, wanted: list[int] | None) -> list[tuple[int, str]]:
     """(step, folder) of the run's checkpoints, all or those in ``wanted`` (ValueError naming a missing one)."""
-    from foarjax.checkpoint import list_checkpoints
-    from foarjax.run_artifacts import run_paths
+    from foarjax.runs.checkpoint import list_checkpoints
+    from foarjax.runs.artifacts import run_paths
 
     found = list_checkpoints(run_paths(run_dir).checkpoints)
     if not found:
@@ -45,9 +45,9 @@ def run_curve(run_dir: str, args, log=print) -> dict:
     import jax
     import numpy as np
 
-    from foarjax import evaluate as ev
-    from foarjax import stats
-    from foarjax.run_artifacts import load_trained_policy, read_run_config
+    from foarjax.evaluation import closed_loop as ev
+    from foarjax.evaluation import stats
+    from foarjax.runs.artifacts import load_trained_policy, read_run_config
 
     batch_size = int(read_run_config(run_dir)["train"]["batch_size"])
     checkpoints = checkpoint_steps(run_dir, args.steps)
@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     _xla_env.enable_compilation_cache()
     import jax
 
-    from foarjax.atomic_io import write_text_atomic
+    from foarjax.common.atomic_io import write_text_atomic
 
     try:
         curves = [run_curve(run, args) for run in args.runs]

@@ -30,8 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from foarjax import policy as policy_lib
-from foarjax.atomic_io import save_figure_atomic, write_json_atomic
-from foarjax.train_step import TrainConfig, init_train_state, make_train_step
+from foarjax.common.atomic_io import save_figure_atomic, write_json_atomic
+from foarjax.training.step import TrainConfig, init_train_state, make_train_step
 
 TABLE_CENTRE = np.array([0.0, 0.12, 0.78])  # m, camera frame
 TABLE_U = np.array([1.0, 0.0, 0.0])  # along the table, camera x

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 import foarjax.sim as sim
-from foarjax.atomic_io import write_json_atomic
+from foarjax.common.atomic_io import write_json_atomic
 from foarjax.sim.rollout import collect_expert_episodes, keys_from_seeds, make_collector
 
 VARIANTS = ("true", "nominal", "ft")

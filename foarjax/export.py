@@ -25,9 +25,9 @@ def export_policy(source: str, out_dir: str) -> dict:
     as a run folder with one checkpoint; returns {"path", "step", "weights", "bytes", "source_bytes"}."""
     import jax
 
-    from foarjax import run_artifacts as artifacts
-    from foarjax.atomic_io import folder_bytes
-    from foarjax.checkpoint import save_checkpoint
+    from foarjax.runs import artifacts
+    from foarjax.common.atomic_io import folder_bytes
+    from foarjax.runs.checkpoint import save_checkpoint
 
     if os.path.exists(os.path.join(out_dir, artifacts.CONFIG_FILE)):
         raise ValueError(f"{out_dir} already holds a run or an export; choose another --out")
@@ -47,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ckpt", default=None, help="run folder or ckpt_<step> folder (default: runs/LATEST)")
     parser.add_argument("--out", required=True, help="folder for the export (must not hold a run)")
     args = parser.parse_args(argv)
-    from foarjax import _xla_env, run_artifacts
+    from foarjax import _xla_env
+    from foarjax.runs import artifacts as run_artifacts
 
     _xla_env.add_cpu_xla_flags()
     try:

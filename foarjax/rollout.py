@@ -7,7 +7,7 @@
 Writes ``<out>/metrics.json`` (per-episode metrics, aggregates with 95 % confidence intervals,
 throughput, the resolved configs), ``episode<i>.mp4`` videos of the first ``--videos`` episodes (the
 frames the policy saw, one per inference) and ``episode0.png`` (φ, |F|, |τ| and the executed target
-over time), and prints a table. Library: ``foarjax.evaluate``.
+over time), and prints a table. Library: ``foarjax.evaluation.closed_loop``.
 """
 
 from __future__ import annotations
@@ -70,11 +70,12 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     import jax
     import numpy as np
 
-    from foarjax import evaluate as ev
-    from foarjax import report, stats
-    from foarjax.config import to_dict
-    from foarjax.atomic_io import write_text_atomic
-    from foarjax.run_artifacts import latest_run, load_trained_policy, run_folder_of
+    from foarjax.evaluation import closed_loop as ev
+    from foarjax.evaluation import report
+    from foarjax.evaluation import stats
+    from foarjax.common.config import to_dict
+    from foarjax.common.atomic_io import write_text_atomic
+    from foarjax.runs.artifacts import latest_run, load_trained_policy, run_folder_of
     from foarjax.sim.scene import CONTROL_DT
 
     ckpt = args.ckpt if args.ckpt is not None else latest_run()

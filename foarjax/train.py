@@ -33,7 +33,7 @@ def parameter_counts(policy_name: str, preset: str, overrides: list[str] | tuple
     import jax
 
     from foarjax import policy, sim
-    from foarjax.config import apply_overrides, to_dict
+    from foarjax.common.config import apply_overrides, to_dict
 
     cfg = apply_overrides(policy.policy_preset(preset, policy_name), list(overrides))
     if cfg.obs == "state" and cfg.state_dim == 0:
@@ -106,7 +106,7 @@ def _steps_value(text: str):
 
 def train_loop_defaults():
     """The default ``RunConfig`` (imported lazily: the training loop pulls in the data pipeline)."""
-    from foarjax.train_loop import RunConfig
+    from foarjax.training.loop import RunConfig
 
     return RunConfig()
 
@@ -140,11 +140,12 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({k: report[k] for k in ("policy", "preset", "params_total", "params_by_module")}))
         return 0
 
-    from foarjax import parallel
+    from foarjax.training import parallel
 
     parallel.initialize_distributed()
     _xla_env.enable_compilation_cache()
-    from foarjax import run_artifacts, train_loop
+    from foarjax.runs import artifacts as run_artifacts
+    from foarjax.training import loop as train_loop
     from foarjax.common.interrupts import Interrupted, exit_code, raise_on_signals
 
     try:

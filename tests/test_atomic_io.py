@@ -4,7 +4,7 @@ import stat
 
 import pytest
 
-from foarjax.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
+from foarjax.common.atomic_io import save_figure_atomic, write_json_atomic, write_text_atomic
 
 
 def test_text_and_json_are_complete_and_readable(tmp_path):

@@ -5,7 +5,9 @@ import os
 
 import pytest
 
-from foarjax import demos, train, train_loop
+from foarjax import demos, train
+
+from foarjax.training import loop as train_loop
 
 
 def _run_cfg(data_dir, **changes):

@@ -8,8 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from foarjax import checkpoint, optim
-from foarjax.checkpoint import CheckpointError
+from foarjax.runs import checkpoint
+
+from foarjax.training import optim
+from foarjax.runs.checkpoint import CheckpointError
 
 
 def _tree(seed=0):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from foarjax.chunked_loop import ChunkedLoop
+from foarjax.common.chunked_loop import ChunkedLoop
 
 
 def _loop(num_steps, steps_per_call):

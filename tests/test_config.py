@@ -2,7 +2,7 @@ import dataclasses
 
 import pytest
 
-from foarjax.config import apply_overrides, from_dict, lookup_preset, to_dict
+from foarjax.common.config import apply_overrides, from_dict, lookup_preset, to_dict
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +41,7 @@ def test_check_array_accepts_bfloat16_and_finds_nan():
     import jax.numpy as jnp
     import numpy as np
 
-    from foarjax.checks import check_array
+    from foarjax.common.checks import check_array
 
     check_array("x", jnp.ones((2, 3), jnp.bfloat16), (2, None), dtype_kind="f")
     with pytest.raises(ValueError, match="x: contains 1 NaN"):

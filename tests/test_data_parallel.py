@@ -17,9 +17,10 @@ from foarjax import _xla_env
 _xla_env.add_cpu_xla_flags()
 import jax
 import numpy as np
-from foarjax import parallel, policy as policy_lib
+from foarjax import policy as policy_lib
+from foarjax.training import parallel
 from foarjax.policy.synthetic import synthetic_batch
-from foarjax.train_step import TrainConfig, init_train_state, make_train_step
+from foarjax.training.step import TrainConfig, init_train_state, make_train_step
 
 assert jax.device_count() == 2, jax.devices()
 cfg = policy_lib.policy_preset("tiny", "rise")
@@ -28,7 +29,7 @@ train_cfg = TrainConfig(batch_size=4, total_steps=10, warmup_steps=0, seed=1)
 state = init_train_state(policy, cfg, train_cfg)
 batch = synthetic_batch(jax.random.PRNGKey(int(sys.argv[1])), cfg, 4, 96)  # positional: static under jit
 step = make_train_step(policy, cfg, train_cfg)
-from foarjax.optim import AdamWState
+from foarjax.training.optim import AdamWState
 
 def flat(tree):
     return [np.asarray(x, np.float64).ravel() for x in jax.tree_util.tree_leaves(tree)]

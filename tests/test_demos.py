@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from foarjax import demos
+from foarjax.collect import generate, previews
 from foarjax.data import field_specs, write_dataset
 
 
@@ -58,12 +59,12 @@ def test_batches_do_not_change_the_episodes(tmp_path):
 
     from foarjax.sim.rollout import keys_from_seeds
 
-    seeds = demos.episode_seeds(3, 5)
+    seeds = generate.episode_seeds(3, 5)
     keys = keys_from_seeds(seeds)
     checksums = []
     for batch in (2, 5):
         with DatasetWriter(tmp_path / f"b{batch}", task="wipe", generator_config={}) as writer:
-            run = demos.stream_batches(keyed_rollout, seeds, batch, writer, progress=False)
+            run = generate.stream_batches(keyed_rollout, seeds, batch, writer, progress=False)
         assert run["lane_steps"] == (6 if batch == 2 else 5) * 5 and run["success"].shape == (5,)
         checksums.append(open_dataset(tmp_path / f"b{batch}", verify="full").meta["checksums"])
     assert checksums[0] == checksums[1]
@@ -93,7 +94,7 @@ def test_previews_of_a_synthetic_dataset(tmp_path):
 
     episodes = synthetic_episode_batch(np.random.default_rng(0))
     write_dataset(tmp_path / "ds", episodes, task="wipe", generator_config={})
-    paths = demos.write_previews(str(tmp_path / "ds"))
+    paths = previews.write_previews(str(tmp_path / "ds"))
     assert paths["cloud_written_by"] == "open3d"
     for key in ("frames", "ft"):
         with open(paths[key], "rb") as f:
@@ -113,7 +114,7 @@ def test_ascii_ply_without_open3d(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "open3d", None)  # makes `import open3d` raise ImportError
     points = np.random.default_rng(1).normal(size=(5, 3))
     colours = np.arange(15, dtype=np.uint8).reshape(5, 3)
-    writer = demos.write_point_cloud_ply(str(tmp_path / "c.ply"), points, colours)
+    writer = previews.write_point_cloud_ply(str(tmp_path / "c.ply"), points, colours)
     assert writer.startswith("ascii")
     lines = (tmp_path / "c.ply").read_text().splitlines()
     body = lines[lines.index("end_header") + 1:]

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from foarjax import diffusion
-from foarjax.diffusion import DiffusionConfig
+from foarjax.policy import diffusion
+from foarjax.policy.diffusion import DiffusionConfig
 
 
 def test_schedule_values_match_reference_numbers():

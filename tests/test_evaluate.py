@@ -16,11 +16,11 @@ from foarjax import sim
 from foarjax.control import ReactiveConfig
 from foarjax.data.normalize import fixed_norm_stats
 from foarjax.data.pipeline import PipelineConfig
-from foarjax.evaluate import (EvalConfig, chunk_to_world, episode_keys, fill_nonfinite, init_ft_history,
+from foarjax.evaluation.closed_loop import (EvalConfig, chunk_to_world, episode_keys, fill_nonfinite, init_ft_history,
                               make_closed_loop, make_eval_task, push_ft_history, reactive_config, world_to_chunk)
-from foarjax.geometry import matrix_to_rotation_6d
+from foarjax.common.geometry import matrix_to_rotation_6d
 from foarjax.policy import policy_preset
-from foarjax.run_artifacts import TrainedPolicy
+from foarjax.runs.artifacts import TrainedPolicy
 from foarjax.sim.camera import CameraConfig, camera_to_world
 from foarjax.sim.tasks.peel import PeelTask
 

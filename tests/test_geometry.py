@@ -1,7 +1,7 @@
 import numpy as np
 import jax.numpy as jnp
 
-from foarjax import geometry
+from foarjax.common import geometry
 
 
 def _np_euler(a):

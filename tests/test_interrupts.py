@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from foarjax.checkpoint import list_checkpoints
+from foarjax.runs.checkpoint import list_checkpoints
 from foarjax.common.interrupts import Interrupted, StopRequests, exit_code, raise_on_signals
 from foarjax.demos import main as demos_main
 

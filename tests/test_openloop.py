@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from foarjax import openloop
+from foarjax.evaluation import open_loop
 from foarjax.data import field_specs, open_dataset, write_dataset
 from foarjax.data.normalize import fixed_norm_stats, normalize_actions
 from foarjax.data.pipeline import PipelineConfig
 from foarjax.policy import policy_preset
-from foarjax.run_artifacts import TrainedPolicy
+from foarjax.runs.artifacts import TrainedPolicy
 from foarjax.sim import make
 from untrained_run import write_untrained_run
 
@@ -81,7 +82,7 @@ def test_chunk_errors_match_numpy():
     pred[..., :3] += rng.normal(size=(3, 5, 3)) * 0.01
     pred[..., 3:9] = _rot_z_6d(25.0)
     pred[..., 9] += 0.004
-    got = {k: np.asarray(v) for k, v in openloop.chunk_errors(jnp.asarray(pred, jnp.float32),
+    got = {k: np.asarray(v) for k, v in open_loop.chunk_errors(jnp.asarray(pred, jnp.float32),
                                                               jnp.asarray(true, jnp.float32)).items()}
     dist = np.linalg.norm(pred[..., :3] - true[..., :3], axis=-1) * 1e3
     np.testing.assert_allclose(got["pos_first_mm"], dist[:, 0], rtol=1e-4)
@@ -92,17 +93,17 @@ def test_chunk_errors_match_numpy():
     # the signed world-height error: the first action's offset projected on world z (a random camera pose)
     q, _ = np.linalg.qr(rng.normal(size=(3, 3, 3)))  # (3, 3, 3): a random orthonormal frame per sample
     up = q[:, 2, :]  # row 2 of camera-to-world rotation = world z in camera coordinates
-    got = openloop.chunk_errors(jnp.asarray(pred, jnp.float32), jnp.asarray(true, jnp.float32),
+    got = open_loop.chunk_errors(jnp.asarray(pred, jnp.float32), jnp.asarray(true, jnp.float32),
                                 jnp.asarray(up, jnp.float32))
     want = np.einsum("bi,bi->b", pred[:, 0, :3] - true[:, 0, :3], up) * 1e3
     np.testing.assert_allclose(np.asarray(got["height_first_mm"]), want, rtol=1e-4, atol=1e-3)
 
 
 def test_spread_frames():
-    np.testing.assert_array_equal(openloop.spread_frames(np.arange(10), 4), [0, 3, 6, 9])
-    np.testing.assert_array_equal(openloop.spread_frames(np.arange(3), 50), [0, 1, 2])
+    np.testing.assert_array_equal(open_loop.spread_frames(np.arange(10), 4), [0, 3, 6, 9])
+    np.testing.assert_array_equal(open_loop.spread_frames(np.arange(3), 50), [0, 1, 2])
     with pytest.raises(ValueError, match="no step"):
-        openloop.spread_frames(np.zeros(0, int), 4)
+        open_loop.spread_frames(np.zeros(0, int), 4)
 
 
 def test_errors_on_a_dataset_equal_those_of_the_stored_actions(dataset):
@@ -115,7 +116,7 @@ def test_errors_on_a_dataset_equal_those_of_the_stored_actions(dataset):
     trained = TrainedPolicy(policy=ConstantPolicy(chunk=tuple(map(tuple, chunk.tolist()))), policy_cfg=cfg,
                             params={}, model_state={}, norm_stats=norm, pipeline_cfg=PIPELINE, task="peel",
                             task_overrides={}, step=0, checkpoint="", config={})
-    out = openloop.open_loop_errors(trained, dataset, frames=100, batch=16)
+    out = open_loop.open_loop_errors(trained, dataset, frames=100, batch=16)
     # every step but each episode's last (68 frames, 5 batches, the last one padded)
     np.testing.assert_array_equal(out["frame_index"], np.r_[0:39, 40:69])
     actions, ends = dataset["action"], np.array([40, 70])
@@ -130,14 +131,14 @@ def test_errors_on_a_dataset_equal_those_of_the_stored_actions(dataset):
         assert out["height_first_mm"][i] == pytest.approx((world[2] - demo[0, 2]) * 1e3, rel=1e-3, abs=0.05)
     np.testing.assert_allclose(out["rot_mean_deg"], 40.0, atol=0.05)
     np.testing.assert_array_equal(out["phase"], dataset["phase"][out["frame_index"]])
-    summary = openloop.summarize(out)
+    summary = open_loop.summarize(out)
     assert summary["all"]["frames"] == 68 and set(summary["by_phase"]) == {"0", "1"}
     label = out["contact"] > 0.5
     assert 0 < label.sum() < label.size
     assert summary["all"]["contact_accuracy"] == pytest.approx(np.mean(~label))
     want_bce = -np.mean(np.where(label, np.log(0.25), np.log(0.75)))
     assert summary["all"]["contact_bce"] == pytest.approx(want_bce, rel=1e-5)
-    table = openloop.format_table(summary)
+    table = open_loop.format_table(summary)
     assert "φ acc" in table and "dz0 mm" in table
     assert summary["all"]["height_first_mm"]["mean"] == pytest.approx(out["height_first_mm"].mean(), rel=1e-6)
 
@@ -160,7 +161,7 @@ def test_cli_writes_json_and_rejects_another_tasks_data(dataset, tmp_path, capsy
     with open(os.path.join(run_dir, "openloop.json")) as f:
         result = json.load(f)
     assert result["policy"] == "rise" and result["all"]["frames"] == 6 and "contact_accuracy" not in result["all"]
-    assert all(np.isfinite(result["per_frame"][name]).all() for name in openloop.ERROR_NAMES)
+    assert all(np.isfinite(result["per_frame"][name]).all() for name in open_loop.ERROR_NAMES)
     other = tmp_path / "chop_data"
     write_dataset(str(other), _episodes(np.random.default_rng(2)), task="chop", generator_config={})
     assert openloop.main(["--ckpt", run_dir, "--data", str(other)]) == 2

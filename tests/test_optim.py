@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax import optim
+from foarjax.training import optim
 
 
 def test_adamw_three_steps_match_float64_torch_semantics():

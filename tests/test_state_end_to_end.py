@@ -10,10 +10,11 @@ import jax
 import numpy as np
 import pytest
 
-from foarjax import evaluate as ev
-from foarjax import sim, train_loop
+from foarjax.evaluation import closed_loop as ev
+from foarjax import sim
+from foarjax.training import loop as train_loop
 from foarjax.data import open_dataset
-from foarjax.run_artifacts import load_trained_policy
+from foarjax.runs.artifacts import load_trained_policy
 
 TASK, POLICY, STEPS = "wipe", "foar", 4
 

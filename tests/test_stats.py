@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from foarjax.stats import bootstrap_mean_interval, is_rate, summarize, summarize_metrics, wilson_interval
+from foarjax.evaluation.stats import bootstrap_mean_interval, is_rate, summarize, summarize_metrics, wilson_interval
 
 
 def _wilson_by_hand(k, n, z):

@@ -8,9 +8,10 @@ import jax
 import numpy as np
 import pytest
 
-from foarjax import run_artifacts as artifacts
-from foarjax import train_fit, train_loop
-from foarjax.checkpoint import list_checkpoints, load_checkpoint
+from foarjax.runs import artifacts
+from foarjax.training import fit as train_fit
+from foarjax.training import loop as train_loop
+from foarjax.runs.checkpoint import list_checkpoints, load_checkpoint
 from foarjax.data import DatasetError
 
 TASK, POLICY = "wipe", "foar_3dcls"  # FoAR with the predictor on h_s: the BCE path, no ResNet18 to compile
@@ -221,7 +222,7 @@ def test_a_checkpoint_due_by_steps_waits_for_ckpt_min_s(runs):
 
 
 def test_refit_step_lies_inside_the_warm_up():
-    from foarjax.train_fit import REFIT_MIN_STEPS, refit_step
+    from foarjax.training.fit import REFIT_MIN_STEPS, refit_step
 
     assert refit_step(0, 2000, 50, 20000) == 1 + REFIT_MIN_STEPS
     assert refit_step(0, 2000, 500, 20000) == 1001  # two checkpoint intervals
@@ -231,7 +232,7 @@ def test_refit_step_lies_inside_the_warm_up():
 
 
 def test_fitted_steps_arithmetic():
-    from foarjax.train_fit import fitted_steps
+    from foarjax.training.fit import fitted_steps
 
     assert fitted_steps(1, 20.0, 100.0, 10**7) == 1 + int(0.95 * 20.0 * 100.0)
     assert fitted_steps(1, 20.0, 100.0, 500) == 500  # capped by --steps
@@ -369,7 +370,7 @@ def test_export_holds_the_inference_weights_and_loads_like_the_run(runs, tmp_pat
     """An export loads to the same policy, weights, statistics and configs as its run, in a smaller folder;
     a run with an EMA exports the EMA; an export cannot be resumed or overwritten."""
     from foarjax import export
-    from foarjax.checkpoint import save_checkpoint
+    from foarjax.runs.checkpoint import save_checkpoint
 
     _, full, *_ = runs
     assert export.main(["--ckpt", full["run_dir"], "--out", str(tmp_path / "plain")]) == 0

@@ -5,11 +5,11 @@ import os
 import jax
 import numpy as np
 
-from foarjax.checkpoint import save_checkpoint
-from foarjax.config import to_dict
+from foarjax.runs.checkpoint import save_checkpoint
+from foarjax.common.config import to_dict
 from foarjax.data.normalize import fixed_norm_stats
 from foarjax.policy import get
-from foarjax.run_artifacts import RUN_FORMAT_VERSION, write_latest, write_run_config
+from foarjax.runs.artifacts import RUN_FORMAT_VERSION, write_latest, write_run_config
 
 
 def untrained_weights(cfg):

@@ -22,10 +22,10 @@ import time
 import jax
 import jax.numpy as jnp
 
-from foarjax.atomic_io import write_json_atomic
+from foarjax.common.atomic_io import write_json_atomic
 from foarjax import policy
 from foarjax.policy.synthetic import synthetic_batch
-from foarjax.train_step import TrainConfig, init_train_state, make_train_step
+from foarjax.training.step import TrainConfig, init_train_state, make_train_step
 
 
 def median_ms(fn, repeats: int, warmup: int = 2) -> tuple[float, float]:

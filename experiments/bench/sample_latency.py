@@ -28,8 +28,10 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from foarjax import diffusion, policy
-from foarjax.atomic_io import write_json_atomic
+from foarjax import policy
+
+from foarjax.policy import diffusion
+from foarjax.common.atomic_io import write_json_atomic
 from foarjax.nn.unet1d import unet1d, unet1d_apply, unet1d_film_parts
 from foarjax.policy.core import cast_floats
 from foarjax.policy.head import sample_actions

@@ -1,4 +1,4 @@
-"""Data-parallel training scaling over 1, 2, 4, 8 devices of one host (jax.sharding, foarjax.parallel).
+"""Data-parallel training scaling over 1, 2, 4, 8 devices of one host (jax.sharding, foarjax.training.parallel).
 
 For each device count D: the FoAR train step is jitted with a replicated state and a batch split over a
 1-D data mesh; the same seed, the same initial params and the same sequence of synthetic batches are
@@ -26,10 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax import parallel, policy as policy_lib
+from foarjax import policy as policy_lib
+
+from foarjax.training import parallel
 from foarjax.policy.config import policy_preset
 from foarjax.policy.synthetic import synthetic_batch
-from foarjax.train_step import TrainConfig, init_train_state_on_host, make_train_step
+from foarjax.training.step import TrainConfig, init_train_state_on_host, make_train_step
 
 
 def _parse() -> argparse.Namespace:

@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 import foarjax.sim as sim
-from foarjax.atomic_io import write_json_atomic
+from foarjax.common.atomic_io import write_json_atomic
 from foarjax.sim.experts import get_expert
 from foarjax.sim.rollout import collect_expert_episodes, keys_from_seeds, make_collector
 from foarjax.sim.scene import SUBSTEPS

@@ -20,7 +20,7 @@ import jax
 import numpy as np
 
 import foarjax.sim as sim
-from foarjax.atomic_io import write_json_atomic
+from foarjax.common.atomic_io import write_json_atomic
 from foarjax.sim.experts import get_expert
 from foarjax.sim.rollout import keys_from_seeds
 from foarjax.sim.scene import SUBSTEPS

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.atomic_io import write_json_atomic
+from foarjax.common.atomic_io import write_json_atomic
 from foarjax.nn.sparse import (init_sparse_encoder, lookup_rows, neighbour_map, sparse_conv, sparse_encoder,
                                sparse_encoder_preset, sparse_site_counts, voxelize)
 from foarjax.nn.sparse import kernel_map

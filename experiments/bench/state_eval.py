@@ -1,5 +1,5 @@
 """Closed-loop evaluation throughput of a state-observation policy (no rendering): episodes/s and control
-steps/s of the jitted loop (``foarjax.evaluate.make_closed_loop``), compile time apart.
+steps/s of the jitted loop (``foarjax.evaluation.closed_loop.make_closed_loop``), compile time apart.
 
     python experiments/bench/state_eval.py --policy foar --batch 50 --steps 300 --out state_eval.json
 
@@ -24,8 +24,8 @@ def random_trained_policy(task_name: str, policy_name: str):
 
     from foarjax import policy, sim
     from foarjax.data.normalize import fixed_norm_stats
-    from foarjax.run_artifacts import TrainedPolicy
-    from foarjax.train_loop import default_pipeline
+    from foarjax.runs.artifacts import TrainedPolicy
+    from foarjax.training.loop import default_pipeline
 
     task = sim.make(task_name)
     cfg = dataclasses.replace(policy.policy_preset("state", policy_name), state_dim=task.state_dim)
@@ -42,7 +42,7 @@ def random_trained_policy(task_name: str, policy_name: str):
 def measure(args) -> dict:
     import jax
 
-    from foarjax import evaluate as ev
+    from foarjax.evaluation import closed_loop as ev
 
     trained = random_trained_policy(args.task, args.policy)
     eval_cfg = ev.EvalConfig(episodes=args.batch, batch=args.batch, max_steps=args.steps, video_episodes=0)
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     from foarjax import _xla_env
 
     _xla_env.add_cpu_xla_flags()
-    from foarjax.atomic_io import write_json_atomic
+    from foarjax.common.atomic_io import write_json_atomic
 
     result = measure(args)
     write_json_atomic(args.out, result)

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 import foarjax.sim as sim
-from foarjax.atomic_io import write_json_atomic
+from foarjax.common.atomic_io import write_json_atomic
 from foarjax.sim.rollout import keys_from_seeds, make_collector
 
 

@@ -36,13 +36,13 @@ import jax
 import jax.numpy as jnp
 
 from foarjax import policy
-from foarjax.atomic_io import write_json_atomic
-from foarjax import optim
+from foarjax.common.atomic_io import write_json_atomic
+from foarjax.training import optim
 from foarjax.policy import blocks
 from foarjax.policy.head import action_loss
 from foarjax.policy.synthetic import synthetic_batch
 from foarjax.nn.sparse import kernel_map
-from foarjax.train_step import TrainConfig, init_train_state_on_host, make_train_step
+from foarjax.training.step import TrainConfig, init_train_state_on_host, make_train_step
 
 
 # jax.named_scope names the policy code puts around its blocks (see foarjax/policy), most specific first.

@@ -4,7 +4,7 @@
     python experiments/bench/train_loop_rate.py --data data/peel --policy rise --preset tiny --steps 40 \
         --out /tmp/loop_rate.json                                                          # CPU smoke
 
-It builds the loop's own compiled pieces (``foarjax.train_inputs.make_loop_functions``) on a real dataset and
+It builds the loop's own compiled pieces (``foarjax.training.inputs.make_loop_functions``) on a real dataset and
 times ``--steps`` steps in each of these ways (steps/s, after compilation and one warm-up round):
 
   - ``sampler``: the device-side batch sampler alone;
@@ -26,13 +26,15 @@ import time
 import foarjax  # noqa: F401  (sets the MJX CPU XLA flags before jax is imported)
 import jax
 
-from foarjax import _xla_env, parallel
+from foarjax import _xla_env
+
+from foarjax.training import parallel
 from foarjax import policy as policy_lib
-from foarjax.atomic_io import write_json_atomic
+from foarjax.common.atomic_io import write_json_atomic
 from foarjax.data import open_dataset
-from foarjax.train_inputs import make_loop_functions
-from foarjax.train_loop import RunConfig, norm_stats_for, resolve_configs
-from foarjax.train_step import init_train_state_on_host
+from foarjax.training.inputs import make_loop_functions
+from foarjax.training.loop import RunConfig, norm_stats_for, resolve_configs
+from foarjax.training.step import init_train_state_on_host
 
 
 def _rate(run_steps, steps: int) -> float:

@@ -21,7 +21,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 
 EnsembleMode = Literal["act", "new", "old", "avg"]
 _MODES = ("act", "new", "old", "avg")

@@ -29,7 +29,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 from foarjax.control.ensemble import EnsembleBuffer, EnsembleConfig, add_chunk, clear_buffer, init_buffer, pop_action
 
 ReactiveMode = Literal["reactive", "no_reactive", "force_phi_one", "detect"]

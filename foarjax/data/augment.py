@@ -21,7 +21,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from foarjax.geometry import euler_to_matrix, matrix_to_rotation_6d, rotation_6d_to_matrix
+from foarjax.common.geometry import euler_to_matrix, matrix_to_rotation_6d, rotation_6d_to_matrix
 
 
 @dataclasses.dataclass(frozen=True)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 
 
 def samples_in(window_s, ft_rate) -> jnp.ndarray:

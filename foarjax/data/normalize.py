@@ -26,7 +26,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 
 
 @dataclasses.dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 Per sample, all inside one jitted function (batch keys as in docs/interfaces.md):
 
-- depth (mm) -> camera-frame points (``foarjax.sim.camera.depth_to_points``), colours from the RGB frame,
+- depth (mm) -> camera-frame points (``foarjax.common.camera.depth_to_points``), colours from the RGB frame,
   workspace crop by mask (static N = H·W points, or ``num_points`` drawn from the valid ones);
 - F/T history: the ``ft_history`` (T_o = 200) samples up to the step's own sample, left-padded by
   repeating the episode's first sample; each sample rotated with its own sensor orientation into the
@@ -27,13 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 from foarjax.data.augment import (AugmentConfig, augment_actions, augment_ft, color_jitter, rotation_center,
                                   sample_rigid, transform_positions)
 from foarjax.data.labels import frame_ft_indices, future_contact_labels
 from foarjax.data.normalize import check_norm_stats, normalize_actions, normalize_ft, normalize_state
-from foarjax.geometry import quat_to_matrix, transform_points
-from foarjax.sim.camera import depth_to_points
+from foarjax.common.camera import depth_to_points
+from foarjax.common.geometry import ft_sensor_to_camera, transform_points
 
 REQUIRED_FIELDS = ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat", "episode_ends",
                    "ft_episode_ends", "intrinsics", "cam_to_world")
@@ -99,15 +99,6 @@ class PipelineConfig:
             raise ValueError("PipelineConfig: image_size, ft_history and horizon must be >= 1")
 
 
-def ft_to_camera(ft: jnp.ndarray, sensor_quat: jnp.ndarray, cam_to_world: jnp.ndarray) -> jnp.ndarray:
-    """Raw F/T (..., 6) sensor frame -> camera frame: each sample rotated by its own sensor orientation
-    ``sensor_quat`` (..., 4) (w, x, y, z; sensor -> world), then world -> camera (cam_to_world (..., 4, 4))."""
-    sensor_to_cam = jnp.swapaxes(cam_to_world[..., :3, :3], -1, -2) @ quat_to_matrix(sensor_quat)
-    force = jnp.einsum("...ij,...j->...i", sensor_to_cam, ft[..., :3])
-    torque = jnp.einsum("...ij,...j->...i", sensor_to_cam, ft[..., 3:])
-    return jnp.concatenate([force, torque], axis=-1)
-
-
 def crop_mask(points: jnp.ndarray, valid: jnp.ndarray, cam_to_world: jnp.ndarray, cfg: PipelineConfig) -> jnp.ndarray:
     """(B, N) bool: valid camera-frame points (B, N, 3) inside the workspace box of ``cfg.crop_frame``."""
     where = transform_points(cam_to_world, points) if cfg.crop_frame == "world" else points
@@ -140,7 +131,7 @@ def build_observation(rgb: jnp.ndarray, depth_m: jnp.ndarray, intrinsics: jnp.nd
     """Policy observation without augmentation (closed-loop rollouts).
 
     rgb (B, H, W, 3) uint8; depth_m (B, H, W) m (0 = no return); intrinsics (B, 3, 3); cam_to_world
-    (B, 4, 4); ft_camera (B, T_o, 6) raw F/T already in the camera frame (``ft_to_camera`` per sample).
+    (B, 4, 4); ft_camera (B, T_o, 6) raw F/T already in the camera frame (``foarjax.common.geometry.ft_sensor_to_camera`` per sample).
     ``key`` is only needed when ``cfg.num_points`` subsamples the cloud.
     """
     rgb = rgb.astype(jnp.float32) / 255.0
@@ -231,7 +222,7 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
     episode_of_ft = np.repeat(np.arange(ends.size), ft_ends - ft_starts)
 
     cam_to_world = jnp.asarray(arrays["cam_to_world"], jnp.float32)
-    ft_camera = ft_to_camera(raw_ft, jnp.asarray(arrays["ft_sensor_quat"], jnp.float32),
+    ft_camera = ft_sensor_to_camera(raw_ft, jnp.asarray(arrays["ft_sensor_quat"], jnp.float32),
                              cam_to_world[jnp.asarray(episode_of_ft)])
     tables = dict(
         valid_frames=jnp.asarray(valid, jnp.int32),

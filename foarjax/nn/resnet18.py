@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 from foarjax.nn.activations import relu
 from foarjax.nn.conv import conv2d, init_conv2d
 from foarjax.nn.norm import batch_norm, group_norm, init_batch_norm, init_group_norm

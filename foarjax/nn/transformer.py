@@ -12,7 +12,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 from foarjax.nn.activations import dropout, relu
 from foarjax.nn.attention import init_multihead_attention, multihead_attention
 from foarjax.nn import init_random

@@ -13,7 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 from foarjax.nn.activations import mish
 from foarjax.nn.conv import conv1d, conv_transpose1d, init_conv1d, init_conv_transpose1d
 from foarjax.nn.dense import dense, init_dense

@@ -9,8 +9,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from foarjax.config import lookup_preset
-from foarjax.diffusion import DiffusionConfig
+from foarjax.common.config import lookup_preset
+from foarjax.policy.diffusion import DiffusionConfig
 from foarjax.nn.resnet18 import ResNet18Config
 from foarjax.nn.sparse import SparseEncoderConfig, sparse_encoder_preset
 from foarjax.nn.posenc import sparse_axis_steps

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from foarjax import diffusion
+from foarjax.policy import diffusion
 from foarjax.nn.unet1d import init_unet1d, unet1d, unet1d_apply, unet1d_film_parts
 from foarjax.policy.config import PolicyConfig
 

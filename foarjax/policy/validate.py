@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Mapping
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 from foarjax.policy.config import PolicyConfig
 
 _POINT_KEYS = ("cloud_xyz", "cloud_rgb", "cloud_mask")

@@ -23,7 +23,6 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
-from foarjax.geometry import quat_to_matrix
 
 Six = tuple[float, float, float, float, float, float]
 
@@ -103,29 +102,6 @@ def low_pass_ft(cfg: FTSensorConfig, readings: jnp.ndarray, previous: jnp.ndarra
 
     last, filtered = jax.lax.scan(step, previous.astype(readings.dtype), readings)
     return filtered, last
-
-
-def rotate_ft(force_torque: jnp.ndarray, rot: jnp.ndarray) -> jnp.ndarray:
-    """Express (..., 6) wrenches in another frame: ``rot`` (..., 3, 3) maps sensor to target axes.
-
-    Force and torque are both rotated; the torque keeps the sensor origin as its reference point
-    (as FoAR's code does when it moves readings to the camera frame).
-    """
-    force = jnp.einsum("...ij,...j->...i", rot, force_torque[..., :3])
-    torque = jnp.einsum("...ij,...j->...i", rot, force_torque[..., 3:])
-    return jnp.concatenate([force, torque], axis=-1)
-
-
-def ft_sensor_to_world(force_torque: jnp.ndarray, sensor_quat: jnp.ndarray) -> jnp.ndarray:
-    """(..., 6) sensor-frame wrenches -> world axes, given the sensor orientation (..., 4) (w, x, y, z)."""
-    return rotate_ft(force_torque, quat_to_matrix(sensor_quat))
-
-
-def ft_sensor_to_camera(force_torque: jnp.ndarray, sensor_quat: jnp.ndarray,
-                        cam_to_world: jnp.ndarray) -> jnp.ndarray:
-    """(..., 6) sensor-frame wrenches -> camera axes (OpenCV), ``cam_to_world`` (4, 4)."""
-    world_to_cam = jnp.swapaxes(cam_to_world[..., :3, :3], -1, -2)
-    return rotate_ft(force_torque, world_to_cam @ quat_to_matrix(sensor_quat))
 
 
 def ft_sensor_slices(mj_model, force_sensor: str, torque_sensor: str) -> tuple[int, int]:

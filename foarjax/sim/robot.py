@@ -6,7 +6,7 @@ F/T sensor addresses.
 
 Kinematics. The wrist body carries slides along world x, y, z followed by hinges about z, y, x (MuJoCo
 applies joints of one body in order, each in the frame left by the previous one), so the wrist rotation
-is ``Rz(q_rz) @ Ry(q_ry) @ Rx(q_rx)`` — the ``foarjax.geometry.euler_to_matrix`` convention.
+is ``Rz(q_rz) @ Ry(q_ry) @ Rx(q_rx)`` — the ``foarjax.common.geometry.euler_to_matrix`` convention.
 Beyond the flange (the ``ft_site`` where the F/T sensor sits) the ``gripper`` body holds the palm and two
 fingers sliding along the gripper y axis. The TCP site sits between the fingertips' centres; its frame is
 the gripper frame turned 180 deg about x, so TCP z points along the approach direction (down at home).
@@ -24,7 +24,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.geometry import rotation_6d_to_matrix
+from foarjax.common.geometry import rotation_6d_to_matrix
 
 # TCP frame in the gripper frame: rotation by pi about x (z points out of the palm, between the fingers)
 TCP_IN_GRIPPER = np.diag([1.0, -1.0, -1.0])

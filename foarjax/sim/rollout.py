@@ -1,5 +1,5 @@
 """Batched expert rollouts: ``lax.scan`` over T_max control steps of all seeds at once (vmapped), jitted as
-one call or as chunks of steps (``foarjax.chunked_loop``).
+one call or as chunks of steps (``foarjax.common.chunked_loop``).
 
 Per control step t the episode records the observation *before* the action (RGB-D, TCP pose, width, the
 task's state observation ``task.observe_state``), the
@@ -17,10 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.checks import check_array
-from foarjax.chunked_loop import ChunkedLoop
-from foarjax.geometry import matrix_to_rotation_6d, rotation_6d_to_matrix
-from foarjax.sim.camera import camera_intrinsics, camera_to_world
+from foarjax.common.checks import check_array
+from foarjax.common.chunked_loop import ChunkedLoop
+from foarjax.common.camera import camera_intrinsics, camera_to_world
+from foarjax.common.geometry import world_target_to_camera
 from foarjax.sim.experts import get_expert
 from foarjax.sim.scene import CONTROL_DT, FT_PER_CONTROL
 
@@ -32,22 +32,6 @@ def _quat_mul(a, b):
     bw, bx, by, bz = b
     return jnp.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
                       aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
-
-
-def world_target_to_camera(target: jnp.ndarray, cam_to_world: jnp.ndarray) -> jnp.ndarray:
-    """(..., 10) world-frame TCP target -> camera frame (position and 6-D rotation; width unchanged)."""
-    rot_wc, centre = cam_to_world[:3, :3], cam_to_world[:3, 3]
-    pos = (target[..., :3] - centre) @ rot_wc
-    rot = jnp.einsum("ji,...jk->...ik", rot_wc, rotation_6d_to_matrix(target[..., 3:9]))
-    return jnp.concatenate([pos, matrix_to_rotation_6d(rot), target[..., 9:]], axis=-1)
-
-
-def camera_target_to_world(target: jnp.ndarray, cam_to_world: jnp.ndarray) -> jnp.ndarray:
-    """Inverse of ``world_target_to_camera``."""
-    rot_wc, centre = cam_to_world[:3, :3], cam_to_world[:3, 3]
-    pos = target[..., :3] @ rot_wc.T + centre
-    rot = jnp.einsum("ij,...jk->...ik", rot_wc, rotation_6d_to_matrix(target[..., 3:9]))
-    return jnp.concatenate([pos, matrix_to_rotation_6d(rot), target[..., 9:]], axis=-1)
 
 
 def _expert_config(expert, task_name: str, overrides: dict | None):

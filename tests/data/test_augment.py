@@ -9,7 +9,7 @@ import pytest
 
 from foarjax.data.augment import (AugmentConfig, adjust_colors, augment_actions, augment_ft, cloud_centroid,
                                   color_jitter, rotation_center, sample_rigid, transform_positions)
-from foarjax.geometry import euler_to_matrix, matrix_to_rotation_6d
+from foarjax.common.geometry import euler_to_matrix, matrix_to_rotation_6d
 
 
 def _random_rot6d(rng, shape):

@@ -8,8 +8,10 @@ import jax
 import numpy as np
 import pytest
 
-from foarjax import policy, train_loop
-from foarjax.train_step import TrainConfig, init_train_state
+from foarjax import policy
+
+from foarjax.training import loop as train_loop
+from foarjax.training.step import TrainConfig, init_train_state
 
 LIMIT_BYTES, FILE_BYTES = 56_000_000, 15_000_000
 

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax import diffusion
+from foarjax.policy import diffusion
 from foarjax.nn.unet1d import unet1d
 from foarjax.policy import policy_preset
 from foarjax.policy.head import init_action_head, sample_actions

@@ -13,7 +13,7 @@ import numpy as np
 
 from foarjax import policy as policy_lib
 from foarjax.policy.synthetic import synthetic_batch
-from foarjax.train_step import TrainConfig, init_train_state, make_train_step
+from foarjax.training.step import TrainConfig, init_train_state, make_train_step
 
 STEPS = 2000
 

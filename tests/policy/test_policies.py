@@ -69,7 +69,7 @@ def test_on_host_runs_on_the_cpu_and_matches_a_direct_call(monkeypatch):
 
 def test_init_on_host_equals_init_inside_jit():
     """Outside jit ``init`` compiles on the host CPU; inside a trace it is inlined: the same numbers."""
-    from foarjax.train_step import TrainConfig, init_train_state
+    from foarjax.training.step import TrainConfig, init_train_state
 
     # rise: no ResNet18, so each init compile takes ~10 s on a 2-core CPU, not ~20 s
     cfg, pol = policy.policy_preset("tiny", "rise"), policy.get("rise")

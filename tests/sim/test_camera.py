@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from foarjax.common import camera as pinhole
 from foarjax.sim import camera as cam
 from foarjax.sim.raycast import cast_rays
 
@@ -45,15 +46,15 @@ def scene():
     mujoco.mj_forward(m, d)
     mx = mjx.put_model(m)
     dx = mjx.kinematics(mx, mjx.put_data(m, d))
-    cfg = cam.CameraConfig(width=WIDTH, height=HEIGHT, fovy_deg=50.0, position=(1.0, -0.3, 0.55),
+    cfg = pinhole.CameraConfig(width=WIDTH, height=HEIGHT, fovy_deg=50.0, position=(1.0, -0.3, 0.55),
                            look_at=(0.5, 0.0, 0.05))
     return m, d, mx, dx, cfg
 
 
 def reference_depth_c(m, d, cfg, groups=(1, 1, 1, 0, 0, 0)):
     """Per-pixel depth and geom id from MuJoCo C's mj_ray (float64), the independent oracle."""
-    k = np.asarray(cam.camera_intrinsics(cfg), np.float64)
-    pose = np.asarray(cam.camera_to_world(cfg), np.float64)
+    k = np.asarray(pinhole.camera_intrinsics(cfg), np.float64)
+    pose = np.asarray(pinhole.camera_to_world(cfg), np.float64)
     depth = np.zeros((cfg.height, cfg.width))
     ids = -np.ones((cfg.height, cfg.width), np.int64)
     geomid = np.zeros(1, np.int32)
@@ -69,25 +70,25 @@ def reference_depth_c(m, d, cfg, groups=(1, 1, 1, 0, 0, 0)):
 
 
 def test_intrinsics_and_pose_by_hand():
-    cfg = cam.CameraConfig(width=32, height=24, fovy_deg=60.0, position=(1.0, 0.0, 0.0), look_at=(0.0, 0.0, 0.0))
-    k = np.asarray(cam.camera_intrinsics(cfg))
+    cfg = pinhole.CameraConfig(width=32, height=24, fovy_deg=60.0, position=(1.0, 0.0, 0.0), look_at=(0.0, 0.0, 0.0))
+    k = np.asarray(pinhole.camera_intrinsics(cfg))
     f = 12.0 / np.tan(np.radians(30.0))
     np.testing.assert_allclose(k, [[f, 0, 15.5], [0, f, 11.5], [0, 0, 1]], rtol=1e-6)
-    pose = np.asarray(cam.camera_to_world(cfg))
+    pose = np.asarray(pinhole.camera_to_world(cfg))
     # Looking along -x with z up: right = +y, down = -z, forward = -x.
     np.testing.assert_allclose(pose[:3, :3], [[0, 0, -1], [1, 0, 0], [0, -1, 0]], atol=1e-6)
     np.testing.assert_allclose(pose[:3, 3], [1, 0, 0])
-    explicit = cam.camera_intrinsics(dataclasses.replace(cfg, fx=100.0, fy=90.0, cx=10.0, cy=7.0))
+    explicit = pinhole.camera_intrinsics(dataclasses.replace(cfg, fx=100.0, fy=90.0, cx=10.0, cy=7.0))
     np.testing.assert_allclose(explicit, [[100, 0, 10], [0, 90, 7], [0, 0, 1]])
 
 
 def test_bad_config_raises():
     with pytest.raises(ValueError, match="coincide"):
-        cam.CameraConfig(position=(0.0, 0.0, 1.0), look_at=(0.0, 0.0, 1.0))
+        pinhole.CameraConfig(position=(0.0, 0.0, 1.0), look_at=(0.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="parallel"):
-        cam.CameraConfig(position=(0.0, 0.0, 1.0), look_at=(0.0, 0.0, 0.0))
+        pinhole.CameraConfig(position=(0.0, 0.0, 1.0), look_at=(0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="width"):
-        cam.CameraConfig(width=0)
+        pinhole.CameraConfig(width=0)
 
 
 def test_depth_of_plane_and_box_is_analytic():
@@ -101,7 +102,7 @@ def test_depth_of_plane_and_box_is_analytic():
     mx, dx = mjx.put_model(m), mjx.put_data(m, d)
     rng = np.random.default_rng(0)
     height = rng.uniform(0.5, 1.0)
-    cfg = cam.CameraConfig(width=WIDTH, height=HEIGHT, fovy_deg=40.0, position=(0.0, 0.0, height),
+    cfg = pinhole.CameraConfig(width=WIDTH, height=HEIGHT, fovy_deg=40.0, position=(0.0, 0.0, height),
                            look_at=(0.0, 0.0, 0.0), up=(1.0, 0.0, 0.0))
     hits = cast_camera_rays(mx, dx, cfg)
     depth, ids = np.asarray(hits.depth), np.asarray(hits.geom_id)
@@ -123,8 +124,8 @@ def test_depth_matches_mujoco_c_and_points_lie_on_surfaces(scene):
     assert 2 not in ids  # the group-3 helper is excluded
     np.testing.assert_allclose(np.asarray(hits.depth)[agree], ref_depth[agree], atol=1e-4)
     # Back-projected points lie on the geom they hit: the analytic signed distance is ~0.
-    points, valid = cam.depth_to_points(hits.depth, cam.camera_intrinsics(cfg))
-    world = np.asarray(cam.points_camera_to_world(points, cam.camera_to_world(cfg)), np.float64)
+    points, valid = pinhole.depth_to_points(hits.depth, pinhole.camera_intrinsics(cfg))
+    world = np.asarray(pinhole.points_camera_to_world(points, pinhole.camera_to_world(cfg)), np.float64)
     flat_ids = ids.reshape(-1)
     for g in np.unique(flat_ids[np.asarray(valid)]):
         local = (world[flat_ids == g] - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)
@@ -147,8 +148,8 @@ def test_depth_matches_mujoco_c_and_points_lie_on_surfaces(scene):
 def test_matches_mjx_ray(scene):
     """Same nearest geom and distance as mjx.ray vmapped over pixels (unit directions)."""
     m, d, mx, dx, cfg = scene
-    pose = cam.camera_to_world(cfg)
-    dirs = cam.pixel_directions(cfg) @ pose[:3, :3].T
+    pose = pinhole.camera_to_world(cfg)
+    dirs = pinhole.pixel_directions(cfg) @ pose[:3, :3].T
     unit = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
     ref_dist, ref_id = jax.vmap(lambda v: mjx.ray(mx, dx, pose[:3, 3], v, (1, 1, 1, 0, 0, 0)))(unit)
     hits = cast_rays(mx, dx, pose[:3, 3], unit, cam.renderable_geom_ids(mx, cfg))
@@ -162,8 +163,8 @@ def test_projection_lands_on_the_pixel_whose_ray_hits(scene):
     m, d, mx, dx, cfg = scene
     hits = cast_camera_rays(mx, dx, cfg)
     valid = np.asarray(hits.depth) > 0
-    uv, z = cam.project_points(hits.points_world.reshape(-1, 3), cam.camera_intrinsics(cfg),
-                               cam.camera_to_world(cfg))
+    uv, z = pinhole.project_points(hits.points_world.reshape(-1, 3), pinhole.camera_intrinsics(cfg),
+                               pinhole.camera_to_world(cfg))
     v, u = np.meshgrid(np.arange(HEIGHT), np.arange(WIDTH), indexing="ij")
     np.testing.assert_allclose(np.asarray(uv).reshape(HEIGHT, WIDTH, 2)[valid],
                                np.stack([u, v], -1)[valid], atol=2e-3)
@@ -213,7 +214,7 @@ def test_lambert_shading_matches_formula(scene):
 def test_depth_noise_statistics():
     rng = np.random.default_rng(1)
     z = rng.uniform(0.4, 1.5)
-    cfg = cam.CameraConfig(width=WIDTH, height=HEIGHT, depth_quantum=0.0, dropout_fraction=0.0)
+    cfg = pinhole.CameraConfig(width=WIDTH, height=HEIGHT, depth_quantum=0.0, dropout_fraction=0.0)
     depth = jnp.full((200, 500), z, jnp.float32)
     noisy = np.asarray(cam.degrade_depth(cfg, depth, jnp.ones_like(depth), jax.random.PRNGKey(3)), np.float64)
     err = noisy - z
@@ -237,7 +238,7 @@ def test_depth_to_points_against_open3d():
     depth = rng.uniform(0.3, 1.2, (HEIGHT, WIDTH)).astype(np.float32)
     depth[rng.random((HEIGHT, WIDTH)) < 0.2] = 0.0
     k = np.array([[30.0, 0, 15.2], [0, 28.0, 11.7], [0, 0, 1]])
-    points, valid = cam.depth_to_points(jnp.asarray(depth), jnp.asarray(k, jnp.float32))
+    points, valid = pinhole.depth_to_points(jnp.asarray(depth), jnp.asarray(k, jnp.float32))
     intr = o3d.camera.PinholeCameraIntrinsic(WIDTH, HEIGHT, k[0, 0], k[1, 1], k[0, 2], k[1, 2])
     ref = np.asarray(o3d.geometry.PointCloud.create_from_depth_image(
         o3d.geometry.Image(depth), intr, depth_scale=1.0, depth_trunc=10.0).points)

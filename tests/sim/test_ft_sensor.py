@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from foarjax.geometry import quat_to_matrix
+from foarjax.common.geometry import quat_to_matrix
+from foarjax.common import geometry
 from foarjax.sim import ft_sensor as fts
 
 
@@ -165,12 +166,12 @@ def test_frame_changes_against_numpy():
     ft = rng.normal(size=(7, 6))
     quat = np.stack([random_quat(rng) for _ in range(7)])
     rot = np.asarray(quat_to_matrix(jnp.asarray(quat)), np.float64)
-    world = np.asarray(fts.ft_sensor_to_world(jnp.asarray(ft), jnp.asarray(quat)))
+    world = np.asarray(geometry.ft_sensor_to_world(jnp.asarray(ft), jnp.asarray(quat)))
     want = np.concatenate([np.einsum("nij,nj->ni", rot, ft[:, :3]), np.einsum("nij,nj->ni", rot, ft[:, 3:])], 1)
     np.testing.assert_allclose(world, want, atol=1e-5)
     cam = np.eye(4)
     cam[:3, :3] = np.asarray(quat_to_matrix(jnp.asarray(random_quat(rng))))
-    in_cam = np.asarray(fts.ft_sensor_to_camera(jnp.asarray(ft), jnp.asarray(quat), jnp.asarray(cam)))
+    in_cam = np.asarray(geometry.ft_sensor_to_camera(jnp.asarray(ft), jnp.asarray(quat), jnp.asarray(cam)))
     np.testing.assert_allclose(in_cam[:, :3], want[:, :3] @ cam[:3, :3], atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(in_cam[:, 3:], axis=1), np.linalg.norm(ft[:, 3:], axis=1), rtol=1e-5)
 

@@ -5,7 +5,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from foarjax.geometry import euler_to_matrix, matrix_to_rotation_6d
+from foarjax.common.geometry import euler_to_matrix, matrix_to_rotation_6d
 from foarjax.sim import robot
 from foarjax.sim.scene import SceneParts, assemble_scene
 

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 import foarjax.sim as sim
-from foarjax.geometry import matrix_to_rotation_6d, quat_to_matrix, rotation_6d_to_matrix
+from foarjax.common.geometry import matrix_to_rotation_6d, quat_to_matrix, rotation_6d_to_matrix
 from foarjax.sim.camera import CameraConfig
-from foarjax.sim.rollout import (camera_target_to_world, collect_expert_episodes, keys_from_seeds, make_collector,
-                                 world_target_to_camera)
+from foarjax.common.geometry import camera_target_to_world, world_target_to_camera
+from foarjax.sim.rollout import collect_expert_episodes, keys_from_seeds, make_collector
 
 H, W, T, E = 6, 8, 2, 2
 

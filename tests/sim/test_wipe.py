@@ -13,7 +13,7 @@ from mujoco import mjx
 import foarjax.sim as sim
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.robot import ctrl_from_target
-from foarjax.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix
+from foarjax.common.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix
 from foarjax.sim.tasks.base import State, hold_if_stopped, latch_protective_stop, protective_stop_fields
 from expert_episode import expert_episode_fn
 from numpy_reference import quat_to_matrix as quat_to_matrix_f64

@@ -8,7 +8,7 @@ import pytest
 from mujoco import mjx
 
 import foarjax.sim as sim
-from foarjax.geometry import euler_to_matrix, quat_to_matrix
+from foarjax.common.geometry import euler_to_matrix, quat_to_matrix
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.experts import wipe as expert
 from foarjax.sim.rollout import collect_expert_episodes, keys_from_seeds

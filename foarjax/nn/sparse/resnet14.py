@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.checks import check_array
-from foarjax.config import lookup_preset
+from foarjax.common.checks import check_array
+from foarjax.common.config import lookup_preset
 from foarjax.nn.norm import batch_norm, init_batch_norm
 from foarjax.nn.sparse.conv import init_sparse_conv, linear_sites, sparse_conv, sum_pool
 from foarjax.nn.sparse.kernel_map import exact_site_map, neighbour_map

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 from foarjax.nn.sparse.sites import (SENTINEL_KEY, SparseSites, encode_keys, in_key_range, sites_from_keys,
                                      unique_sites)
 

@@ -22,8 +22,9 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from foarjax.geometry import matrix_to_rotation_6d, quat_to_matrix
-from foarjax.sim.ft_sensor import ft_sensor_to_world, read_ft
+from foarjax.common.geometry import matrix_to_rotation_6d, quat_to_matrix
+from foarjax.common.geometry import ft_sensor_to_world
+from foarjax.sim.ft_sensor import read_ft
 from foarjax.sim.robot import TCP_IN_GRIPPER
 from foarjax.sim.scene import CONTROL_DT
 from foarjax.sim.tasks.peel import blade_bottom_in_tool

@@ -30,7 +30,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from foarjax.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix, rotation_6d_to_matrix
+from foarjax.common.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix, rotation_6d_to_matrix
 from foarjax.sim.robot import TCP_IN_GRIPPER
 from foarjax.sim.scene import CONTROL_DT
 

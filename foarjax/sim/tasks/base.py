@@ -24,8 +24,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from foarjax.checks import check_array
-from foarjax.geometry import matrix_to_rotation_6d, quat_to_matrix
+from foarjax.common.checks import check_array
+from foarjax.common.geometry import matrix_to_rotation_6d, quat_to_matrix
 from foarjax.sim import robot as robot_lib
 from foarjax.sim.scene import FT_PER_CONTROL, FT_STRIDE, SUBSTEPS, SceneParts, assemble_scene
 

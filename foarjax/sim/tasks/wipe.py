@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix
+from foarjax.common.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig

@@ -12,7 +12,7 @@ import tempfile
 
 import numpy as np
 
-from foarjax.checks import check_array
+from foarjax.common.checks import check_array
 
 
 def _atomic_target(path: str, suffix: str) -> str:
@@ -113,7 +113,7 @@ def plot_episode(path: str, trajectory: dict, episode: int, *, phi_threshold: fl
 
 
 def format_table(summary: dict, timing: dict | None = None) -> str:
-    """Fixed-width table of ``foarjax.stats.summarize_metrics`` output (+ throughput lines)."""
+    """Fixed-width table of ``foarjax.evaluation.stats.summarize_metrics`` output (+ throughput lines)."""
     rows = [("metric", "mean", "95 % CI", "n", "method")]
     for name, s in summary.items():
         rows.append((name, f"{s['mean']:.3f}", f"[{s['ci_low']:.3f}, {s['ci_high']:.3f}]", str(s["n"]), s["method"]))

@@ -17,7 +17,7 @@ physics substeps (``task.step``) and pushes the 10 new F/T samples into the hist
 
 F/T. The policy sees what it was trained on: the sensor's reading (load + per-episode bias + noise,
 ``task.ft_reading``), each sample rotated by its own sensor orientation into the camera frame
-(``ft_to_camera``), the last ``policy_cfg.ft_history`` samples oldest first, normalized by
+(``foarjax.common.geometry.ft_sensor_to_camera``), the last ``policy_cfg.ft_history`` samples oldest first, normalized by
 ``build_observation``. Algorithm 1's thresholds use the latest sample with the reading at reset
 subtracted (``tare_thresholds``), as the authors tare their sensor at evaluation start. Non-finite F/T
 samples are replaced by the last finite one (a zero wrench at reset) and flag the episode ``ft_fault``;
@@ -33,12 +33,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.chunked_loop import ChunkedLoop
+from foarjax.common.chunked_loop import ChunkedLoop
 from foarjax.control import Controller, ReactiveConfig, control_tick, init_controller, on_inference, should_infer
 from foarjax.data.normalize import unnormalize_actions
-from foarjax.data.pipeline import build_observation, build_state_observation, ft_to_camera
-from foarjax.sim.camera import camera_intrinsics, camera_to_world
-from foarjax.sim.rollout import camera_target_to_world, world_target_to_camera
+from foarjax.data.pipeline import build_observation, build_state_observation
+from foarjax.common.camera import camera_intrinsics, camera_to_world
+from foarjax.common.geometry import camera_target_to_world, ft_sensor_to_camera, world_target_to_camera
 
 REACTIVE_SWITCHES = {"on": "reactive", "off": "no_reactive", "phi1": "force_phi_one", "detect": "detect"}
 DISTURBANCES = ("none", "rewrite", "move", "rewrite+move")
@@ -195,7 +195,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
     ft_history: (B, T_o, 6) final history (camera frame, N, N·m); ft_samples (B, T, 10, 6) with record_ft.
     ``run.compile(keys)`` compiles ahead for that batch shape and returns ``compiled(params, model_state,
     keys)``; ``run.weights`` are the (params, model_state) it takes first. With ``eval_cfg.steps_per_call``
-    the scan runs as several jitted calls of that many steps (``foarjax.chunked_loop``).
+    the scan runs as several jitted calls of that many steps (``foarjax.common.chunked_loop``).
     """
     policy_cfg = trained.policy_cfg
     if eval_cfg.inference_dtype is not None:
@@ -216,7 +216,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
 
     def read_camera_ft(states, previous):
         reading, bad = fill_nonfinite(jax.vmap(task.ft_reading)(states), previous)
-        return reading, ft_to_camera(reading, states.ft_quat, cam_to_world), bad
+        return reading, ft_sensor_to_camera(reading, states.ft_quat, cam_to_world), bad
 
     def observe(carry: LoopCarry, t, render_keys, key_obs):
         """The policy's observation and the RGB frame (None for state observations: nothing is rendered)."""

@@ -88,6 +88,10 @@ def _encode(tree: Any, path: str, arrays: dict, dtypes: dict) -> dict:
     return leaf
 
 
+# modules whose NamedTuples older checkpoints name by their former top-level path
+_MOVED_MODULES = {"foarjax.optim": "foarjax.training.optim"}
+
+
 def _decode(desc: dict, arrays: dict, dtypes: dict) -> Any:
     kind = desc["kind"]
     if kind == "none":
@@ -96,6 +100,7 @@ def _decode(desc: dict, arrays: dict, dtypes: dict) -> Any:
         return {k: _decode(v, arrays, dtypes) for k, v in desc["items"].items()}
     if kind == "namedtuple":
         module, _, qualname = desc["class"].partition(":")
+        module = _MOVED_MODULES.get(module, module)
         try:
             cls = importlib.import_module(module)
             for part in qualname.split("."):
@@ -156,7 +161,7 @@ def save_checkpoint(directory: str, *, params, state, opt_state, step: int, rng,
                     extra: Any = None, keep: int = 3, max_file_bytes: int = MAX_FILE_BYTES) -> str:
     """Write ``<directory>/ckpt_<step>`` atomically and delete all but the newest ``keep``; returns its path.
 
-    ``config``: a JSON-able dict (e.g. ``foarjax.config.to_dict`` of the run's configs); ``extra``: any
+    ``config``: a JSON-able dict (e.g. ``foarjax.common.config.to_dict`` of the run's configs); ``extra``: any
     pytree of arrays (normalization statistics, data-loader state) or None. The arrays are split over
     files of at most ``max_file_bytes`` (see the module docstring).
     """

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import jax
 
-from foarjax import parallel
-from foarjax.train_step import make_train_step, schedule_array
+from foarjax.training import parallel
+from foarjax.training.step import make_train_step, schedule_array
 
 DATA_KEY_SALT = 0x5EED  # the batch sampler's key stream is independent of the model's
 LOOP_FIELDS = ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat", "intrinsics", "cam_to_world")

@@ -2,7 +2,7 @@
 
     runs/LATEST                                  text: path of the most recently started run
     runs/<name>/config.json                      resolved configs, norm stats, task, dataset (see below)
-    runs/<name>/checkpoints/ckpt_<step>/         ``foarjax.checkpoint`` folders (last few kept)
+    runs/<name>/checkpoints/ckpt_<step>/         ``foarjax.runs.checkpoint`` folders (last few kept)
     runs/<name>/metrics.jsonl                    one JSON object per logged step
     runs/<name>/loss.png                         loss curves, written at the end
 
@@ -29,7 +29,7 @@ import os
 import typing
 from typing import Any, NamedTuple
 
-from foarjax.atomic_io import write_text_atomic
+from foarjax.common.atomic_io import write_text_atomic
 
 RUN_FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
@@ -145,7 +145,7 @@ class TrainedPolicy(NamedTuple):
 
 def resolve_checkpoint_dir(path: str) -> str:
     """A run folder, its ``checkpoints/`` folder or one ``ckpt_<step>`` folder -> the checkpoint to load."""
-    from foarjax.checkpoint import list_checkpoints
+    from foarjax.runs.checkpoint import list_checkpoints
 
     path = os.fspath(path)
     if not os.path.exists(path):
@@ -164,7 +164,7 @@ def resolve_checkpoint_dir(path: str) -> str:
 def config_from_json(cls: type, data: dict):
     """A frozen-dataclass config from its ``to_dict`` form: nested dataclasses rebuilt, lists as tuples.
 
-    ``foarjax.config.from_dict`` cannot be used here yet: it mis-coerces fixed-length tuple fields such
+    ``foarjax.common.config.from_dict`` cannot be used here yet: it mis-coerces fixed-length tuple fields such
     as ``crop_min: tuple[float, float, float]`` (it pairs the types with the values the wrong way round).
     """
     if not isinstance(data, dict):
@@ -189,7 +189,7 @@ def task_overrides(task: str, task_config: dict | None) -> dict:
     """Top-level fields of ``task_config`` (a ``to_dict`` of the task's config) that differ from the
     defaults of ``task``, as config values ready for ``foarjax.sim.make(task, **overrides)``."""
     from foarjax import sim
-    from foarjax.config import to_dict
+    from foarjax.common.config import to_dict
 
     default = sim.make(task).cfg
     if not task_config:
@@ -224,7 +224,7 @@ def load_trained_policy(path: str, *, expected_policy: str | None = None) -> Tra
 
     from foarjax import policy as policy_lib
     from foarjax import sim
-    from foarjax.checkpoint import CheckpointError, load_checkpoint
+    from foarjax.runs.checkpoint import CheckpointError, load_checkpoint
     from foarjax.data.normalize import check_norm_stats
     from foarjax.data.pipeline import PipelineConfig
 

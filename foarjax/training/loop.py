@@ -3,7 +3,7 @@
     cfgs = resolve_configs(RunConfig(task="peel"), overrides=["train.lr=1e-4"])
     summary = train(cfgs)            # -> runs/<name>/{config.json, checkpoints/, metrics.jsonl, loss.png}
 
-Per step there are two dispatches and no host round trip (``foarjax.train_inputs``): the device-side batch
+Per step there are two dispatches and no host round trip (``foarjax.training.inputs``): the device-side batch
 sampler (jitted with a batch-sharded output over the data mesh, its key ``fold_in(data_key, state.step)``) and
 the sharded train step. The RNG lives in the ``TrainState``, so a run resumed from a checkpoint continues bit for bit.
 Metrics are fetched only every ``log_every`` steps.
@@ -21,19 +21,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.atomic_io import write_text_atomic
-from foarjax import parallel
-from foarjax import run_artifacts as artifacts
-from foarjax.checkpoint import list_checkpoints, load_checkpoint, save_checkpoint
+from foarjax.common.atomic_io import write_text_atomic
+from foarjax.training import parallel
+from foarjax.runs import artifacts
+from foarjax.runs.checkpoint import list_checkpoints, load_checkpoint, save_checkpoint
 from foarjax.common.interrupts import Interrupted, StopRequests
-from foarjax.config import apply_overrides, to_dict
+from foarjax.common.config import apply_overrides, to_dict
 from foarjax.data.pipeline import PipelineConfig
 from foarjax.policy import PolicyConfig, policy_preset
-from foarjax.train_report import (check_empty_clouds, check_sparse_capacity, plot_losses, read_metrics,  # noqa: F401
+from foarjax.training.report import (check_empty_clouds, check_sparse_capacity, plot_losses, read_metrics,  # noqa: F401
                                   schedule_forecast_note, summary_table)
-from foarjax.train_fit import fit_schedule, loop_rate, refit_schedule, refit_step
-from foarjax.train_inputs import make_loop_functions, schedule_on_mesh
-from foarjax.train_step import TrainConfig, TrainState, init_train_state, init_train_state_on_host
+from foarjax.training.fit import fit_schedule, loop_rate, refit_schedule, refit_step
+from foarjax.training.inputs import make_loop_functions, schedule_on_mesh
+from foarjax.training.step import TrainConfig, TrainState, init_train_state, init_train_state_on_host
 
 DATA_ROOT = "data"
 DEFAULT_NUM_DEMOS = 8  # episodes generated when the default dataset folder is empty
@@ -54,7 +54,7 @@ class RunConfig:
     time_limit_s: wall-clock budget of the training loop (setup excluded); when a metric line finds it
     spent, the run checkpoints and stops early (``--resume`` continues it to ``steps``). fit_steps: with
     a time limit, measure the step rate after the first step and shorten the schedule to the steps that
-    fit (at most ``steps``; ``foarjax.train_fit``, the CLI's ``--steps auto``). obs: the observation mode
+    fit (at most ``steps``; ``foarjax.training.fit``, the CLI's ``--steps auto``). obs: the observation mode
     ("pointcloud" or "state"; None: the preset's), for the policy and the pipeline alike; a state run
     generates its demonstrations without rendering.
 
@@ -176,7 +176,7 @@ def default_run_dir(run_cfg: RunConfig, root: str = artifacts.DEFAULT_ROOT) -> s
 def prepare_dataset(run_cfg: RunConfig, *, progress: bool = True, log=print, render: bool = True) -> str:
     """The validated dataset folder for ``run_cfg``, generating ``num_demos`` episodes first if absent
     (without RGB-D when ``render`` is False: enough for state observations, and much faster)."""
-    from foarjax import demos
+    from foarjax.collect import DemoRequest, generate_demos
     from foarjax.data import validate_dataset
     from foarjax.data.writer import META_FILE
 
@@ -192,14 +192,10 @@ def prepare_dataset(run_cfg: RunConfig, *, progress: bool = True, log=print, ren
             os.rmdir(path)
         num_demos = run_cfg.num_demos or DEFAULT_NUM_DEMOS
         log(f"no dataset at {path}: generating {num_demos} {run_cfg.task} demonstrations first")
-        argv = ["--task", run_cfg.task, "--num", str(num_demos), "--out", path, "--seed", str(run_cfg.seed)]
-        if run_cfg.demo_camera is not None:
-            argv += ["--camera", "{}x{}".format(*run_cfg.demo_camera)]
-        if run_cfg.demo_max_steps is not None:
-            argv += ["--max-steps", str(run_cfg.demo_max_steps)]
-        if not render:
-            argv += ["--no-render"]
-        summary = demos.generate(demos.parse_args(argv + ([] if progress else ["--quiet"])))
+        summary = generate_demos(DemoRequest(
+            task=run_cfg.task, num=num_demos, out=path, seed=run_cfg.seed, render=render,
+            camera=None if run_cfg.demo_camera is None else tuple(run_cfg.demo_camera),
+            max_steps=run_cfg.demo_max_steps, progress=progress))
         log(f"generated {summary['episodes']} episodes ({summary['steps']} steps, expert ASR "
             f"{summary['expert_asr']:.2f}) in {summary['compile_s'] + summary['run_s']:.0f} s")
     validate_dataset(path, expected_task=run_cfg.task)
@@ -241,7 +237,7 @@ def check_dataset_matches(dataset, dataset_path: str, policy_cfg: PolicyConfig) 
 
 
 def run_config_dict(cfgs: RunConfigs, *, norm_stats: dict, dataset, dataset_path: str) -> dict:
-    """The JSON of ``config.json`` (layout in ``foarjax.run_artifacts``)."""
+    """The JSON of ``config.json`` (layout in ``foarjax.runs.artifacts``)."""
     generator = dataset.meta.get("generator_config") or {}
     return {
         "format_version": artifacts.RUN_FORMAT_VERSION,

@@ -63,7 +63,7 @@ def warmup_cosine(step, base_lr: float, warmup_steps: int, total_steps: int) -> 
     Same factor as diffusers' ``get_cosine_schedule_with_warmup(num_cycles=0.5)``; float32 scalar.
     """
     step = jnp.asarray(step, jnp.float32)
-    # warmup_steps / total_steps may be traced (a schedule fitted after compilation, foarjax.train_fit).
+    # warmup_steps / total_steps may be traced (a schedule fitted after compilation, foarjax.training.fit).
     warmup_steps, total_steps = jnp.asarray(warmup_steps, jnp.float32), jnp.asarray(total_steps, jnp.float32)
     warm = step / jnp.maximum(1.0, warmup_steps)
     # Clamped so that steps past ``total_steps`` stay at 0 (diffusers' cosine would rise again).

@@ -1,5 +1,5 @@
 """What a training run reports: metric lines and the loss plot, warnings about the first batch and the
-learning-rate schedule, and the end-of-run summary table (used by ``foarjax.train_loop``)."""
+learning-rate schedule, and the end-of-run summary table (used by ``foarjax.training.loop``)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.atomic_io import save_figure_atomic
+from foarjax.common.atomic_io import save_figure_atomic
 from foarjax.policy import PolicyConfig
 
 

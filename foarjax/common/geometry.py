@@ -69,3 +69,44 @@ def invert_transform(transform: jnp.ndarray) -> jnp.ndarray:
     rot, trans = transform[..., :3, :3], transform[..., :3, 3]
     rot_t = jnp.swapaxes(rot, -1, -2)
     return make_transform(rot_t, -jnp.einsum("...ij,...j->...i", rot_t, trans))
+
+
+# --- frames: TCP targets between world and camera, F/T wrenches from the sensor's axes ---
+
+def world_target_to_camera(target: jnp.ndarray, cam_to_world: jnp.ndarray) -> jnp.ndarray:
+    """(..., 10) world-frame TCP target -> camera frame (position and 6-D rotation; width unchanged)."""
+    rot_wc, centre = cam_to_world[:3, :3], cam_to_world[:3, 3]
+    pos = (target[..., :3] - centre) @ rot_wc
+    rot = jnp.einsum("ji,...jk->...ik", rot_wc, rotation_6d_to_matrix(target[..., 3:9]))
+    return jnp.concatenate([pos, matrix_to_rotation_6d(rot), target[..., 9:]], axis=-1)
+
+
+def camera_target_to_world(target: jnp.ndarray, cam_to_world: jnp.ndarray) -> jnp.ndarray:
+    """Inverse of ``world_target_to_camera``."""
+    rot_wc, centre = cam_to_world[:3, :3], cam_to_world[:3, 3]
+    pos = target[..., :3] @ rot_wc.T + centre
+    rot = jnp.einsum("ij,...jk->...ik", rot_wc, rotation_6d_to_matrix(target[..., 3:9]))
+    return jnp.concatenate([pos, matrix_to_rotation_6d(rot), target[..., 9:]], axis=-1)
+
+
+def rotate_ft(force_torque: jnp.ndarray, rot: jnp.ndarray) -> jnp.ndarray:
+    """Express (..., 6) wrenches in another frame: ``rot`` (..., 3, 3) maps sensor to target axes.
+
+    Force and torque are both rotated; the torque keeps the sensor origin as its reference point
+    (as FoAR's code does when it moves readings to the camera frame).
+    """
+    force = jnp.einsum("...ij,...j->...i", rot, force_torque[..., :3])
+    torque = jnp.einsum("...ij,...j->...i", rot, force_torque[..., 3:])
+    return jnp.concatenate([force, torque], axis=-1)
+
+
+def ft_sensor_to_world(force_torque: jnp.ndarray, sensor_quat: jnp.ndarray) -> jnp.ndarray:
+    """(..., 6) sensor-frame wrenches -> world axes, given the sensor orientation (..., 4) (w, x, y, z)."""
+    return rotate_ft(force_torque, quat_to_matrix(sensor_quat))
+
+
+def ft_sensor_to_camera(force_torque: jnp.ndarray, sensor_quat: jnp.ndarray,
+                        cam_to_world: jnp.ndarray) -> jnp.ndarray:
+    """(..., 6) sensor-frame wrenches -> camera axes (OpenCV), ``cam_to_world`` (4, 4)."""
+    world_to_cam = jnp.swapaxes(cam_to_world[..., :3, :3], -1, -2)
+    return rotate_ft(force_torque, world_to_cam @ quat_to_matrix(sensor_quat))

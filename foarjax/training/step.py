@@ -16,7 +16,7 @@ from typing import Any, Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from foarjax import optim
+from foarjax.training import optim
 from foarjax.policy import Policy, PolicyConfig
 from foarjax.policy.core import on_host
 
@@ -84,7 +84,7 @@ def make_train_step(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainCo
     metrics: the policy's (loss, action_loss, bce, contact_prob_mean) plus lr and grad_norm (before
     clipping), float32 scalars. ``train_step(state, batch, schedule)`` with ``schedule`` an int32 (2,)
     array [warm-up steps, total steps] (``schedule_array``) takes the schedule's length as data instead
-    of ``train_cfg``'s constants, so it can change without a recompilation (``foarjax.train_fit``).
+    of ``train_cfg``'s constants, so it can change without a recompilation (``foarjax.training.fit``).
     """
     def loss_fn(params, model_state, batch, key):
         return policy.loss(params, model_state, policy_cfg, batch, key, train=True)

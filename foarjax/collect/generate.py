@@ -1,0 +1,201 @@
+"""Expert demonstrations as a library call: ``generate_demos(DemoRequest(task="wipe", num=8, out=...))``.
+
+Episodes are generated in vmapped batches (one jitted rollout per batch, compiled once; a short last batch
+is padded with extra keys and trimmed), streamed into the dataset writer, then the dataset is validated.
+``python -m foarjax.demos`` and the trainer (a missing dataset) both call ``generate_demos``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Optional
+
+from foarjax.common.atomic_io import folder_bytes
+
+TASKS = ("wipe", "wipe_general", "peel", "chop")
+DISTURBANCES = ("none", "rewrite", "move", "both")
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoRequest:
+    """What to generate. ``out`` defaults to ``data/<task>``, ``batch`` to ``min(num, 8)`` episodes per vmapped
+    rollout; ``render=False`` skips RGB-D (enough for state observations); ``camera`` is (width, height);
+    ``max_steps`` caps the episode in 10 Hz control steps; ``steps_per_call`` splits the jitted loop."""
+    task: str = "wipe"
+    num: int = 8
+    out: Optional[str] = None
+    seed: int = 0
+    batch: Optional[int] = None
+    render: bool = True
+    disturbance: str = "none"
+    max_steps: Optional[int] = None
+    camera: Optional[tuple[int, int]] = None
+    overwrite: bool = False
+    steps_per_call: Optional[int] = None
+    progress: bool = True
+
+    def checked(self) -> "DemoRequest":
+        """The request with its defaults filled in; ValueError naming the first bad field otherwise."""
+        if self.task not in TASKS:
+            raise ValueError(f"unknown task {self.task!r}; choose one of {', '.join(TASKS)}")
+        for name in ("num", "batch", "steps_per_call", "max_steps"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+        if self.disturbance not in DISTURBANCES:
+            raise ValueError(f"unknown disturbance {self.disturbance!r}; choose one of {', '.join(DISTURBANCES)}")
+        if self.disturbance != "none" and self.task != "wipe_general":
+            raise ValueError(f"--disturbance {self.disturbance} applies to wipe_general only, not {self.task}")
+        if self.camera is not None and (len(self.camera) != 2 or min(self.camera) < 1):
+            raise ValueError(f"camera must be (width, height) with positive integers, got {self.camera}")
+        return dataclasses.replace(self, out=self.out or os.path.join("data", self.task),
+                                   batch=min(self.batch or 8, self.num))
+
+
+def build_task(request: "DemoRequest"):
+    """The task object with the request's changes to its config (camera, disturbance) applied."""
+    from foarjax import sim
+
+    task = sim.make(request.task)
+    changes = {}
+    if request.camera is not None:
+        width, height = request.camera
+        changes["camera"] = dataclasses.replace(task.cfg.camera, width=width, height=height)
+    if request.disturbance != "none":
+        changes["disturbance"] = "rewrite+move" if request.disturbance == "both" else request.disturbance
+    return sim.make(request.task, **changes) if changes else task
+
+
+def episode_seeds(seed: int, num: int):
+    """(num,) int64 per-episode seeds ``seed, seed + 1, ...``: episode i does not depend on the batch
+    size, and ``keys_from_seeds([s])`` regenerates any single episode on its own."""
+    import numpy as np
+
+    return np.arange(seed, seed + num, dtype=np.int64)
+
+
+def stream_batches(rollout, seeds, batch: int, writer, *, progress: bool = True, desc: str = "demos") -> dict:
+    """Compile ``rollout`` once for ``batch`` episodes, run it for all ``seeds`` (N,) and stream the
+    episodes (with their ``seed``) into ``writer``; returns timing, per-episode ``success``/``score``
+    and the number of env-steps run (``lane_steps``, padding included).
+
+    ``rollout``: a ``make_collector`` loop or any jittable ``keys (B, 2) -> dict of stacked episode
+    arrays``; the key of seed s is ``foarjax.sim.rollout.keys_from_seeds([s])``.
+    """
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from tqdm import tqdm
+
+    from foarjax.sim.rollout import keys_from_seeds
+
+    seeds = np.asarray(seeds, np.int64)
+    keys, num = keys_from_seeds(seeds), seeds.shape[0]
+    start = time.perf_counter()
+    if hasattr(rollout, "compile"):  # a ChunkedLoop compiles its own pieces
+        compiled = rollout.compile(keys[:batch])
+    else:
+        compiled = jax.jit(rollout).lower(keys[:batch]).compile()
+    compile_s = time.perf_counter() - start
+    successes, scores, metrics, run_s, write_s, lane_steps = [], [], {}, 0.0, 0.0, 0
+    with tqdm(total=num, unit="demo", disable=not progress, desc=desc) as bar:
+        for first in range(0, num, batch):
+            batch_keys = keys[first:first + batch]
+            real = batch_keys.shape[0]
+            if real < batch:  # pad to the compiled batch size rather than compile again
+                batch_keys = jnp.concatenate([batch_keys, keys[:batch - real]])
+            t0 = time.perf_counter()
+            episodes = jax.device_get(compiled(batch_keys))
+            run_s += time.perf_counter() - t0
+            episodes = {k: np.asarray(v)[:real] for k, v in episodes.items()}
+            episodes["seed"] = seeds[first:first + real]
+            t0 = time.perf_counter()
+            writer.add_episodes(episodes)
+            write_s += time.perf_counter() - t0
+            successes.append(episodes["success"])
+            scores.append(episodes["score"])
+            for name, value in episodes.items():
+                if name.startswith("metric_") and value.ndim == 1:
+                    metrics.setdefault(name[len("metric_"):], []).append(value)
+            lane_steps += batch * episodes["ee_pos"].shape[1]
+            bar.update(real)
+    return {"compile_s": compile_s, "run_s": run_s, "write_s": write_s, "success": np.concatenate(successes),
+            "score": np.concatenate(scores), "lane_steps": lane_steps,
+            "metrics": {k: float(np.mean(np.concatenate(v))) for k, v in metrics.items()}}
+
+
+def generate_demos(request: DemoRequest) -> dict:
+    """Run the expert batches for ``request``, write and validate the dataset at ``request.out``; returns the
+    summary numbers (ValueError for a bad request, FileExistsError for an existing dataset without
+    ``overwrite``)."""
+    request = request.checked()
+    import jax
+
+    from foarjax.common.config import to_dict
+    from foarjax.data import DatasetWriter, validate_dataset
+    from foarjax.sim.rollout import make_collector
+    from foarjax.sim.scene import SUBSTEPS
+
+    start = time.perf_counter()
+    task = build_task(args)
+    generator_config = {
+        "command": "python -m foarjax.demos", "task": request.task, "num": request.num, "seed": request.seed,
+        "batch": request.batch, "render": request.render, "disturbance": request.disturbance,
+        "max_steps": request.max_steps, "steps_per_call": request.steps_per_call, "task_config": to_dict(task.cfg),
+        "versions": versions(),
+    }
+    with DatasetWriter(request.out, task=request.task, generator_config=generator_config,
+                       overwrite=request.overwrite) as writer:
+        steps = min(request.max_steps or task.cfg.episode_steps, task.cfg.episode_steps)
+        rollout = make_collector(task, render=request.render, steps=steps, steps_per_call=request.steps_per_call)
+        setup_s = time.perf_counter() - start
+        run = stream_batches(rollout, episode_seeds(request.seed, request.num), request.batch, writer,
+                             progress=request.progress, desc=f"{request.task} demos")
+        close_start = time.perf_counter()
+    validate_start = time.perf_counter()
+    close_s = validate_start - close_start  # checksums, meta.json, the atomic move into place
+    meta = validate_dataset(request.out, expected_task=request.task)
+    validate_s = time.perf_counter() - validate_start
+    return {
+        "task": request.task, "episodes": request.num, "expert_asr": float(run["success"].mean()),
+        "mean_score": float(run["score"].mean()), "std_score": float(run["score"].std()),
+        "steps": meta["num_steps"], "demos_per_s": request.num / run["run_s"],
+        "physics_steps_per_s": run["lane_steps"] * SUBSTEPS / run["run_s"],
+        "compile_s": run["compile_s"], "run_s": run["run_s"], "out": os.path.abspath(request.out),
+        "dataset_mb": folder_bytes(request.out) / 2**20, "device": str(jax.devices()[0].device_kind),
+        "task_metrics_mean": run["metrics"],
+        # where the command's time went (s); import/start-up of the interpreter is not included
+        "parts_s": {"setup": setup_s, "compile": run["compile_s"], "rollout": run["run_s"],
+                    "write": run["write_s"] + close_s, "validate": validate_s},
+    }
+
+
+def versions() -> dict:
+    """The versions a dataset's generator config records."""
+    import jax
+    import mujoco
+
+    from foarjax import __version__
+
+    return {"foarjax": __version__, "jax": jax.__version__, "mujoco": mujoco.__version__}
+
+
+def format_summary(summary: dict) -> str:
+    """A two-column table of the run's numbers."""
+    rows = [
+        ("task", summary["task"]), ("episodes", summary["episodes"]), ("control steps", summary["steps"]),
+        ("expert ASR", f"{summary['expert_asr']:.3f}"),
+        ("mean score", f"{summary['mean_score']:.3f} ± {summary['std_score']:.3f}"),
+        ("demos/s", f"{summary['demos_per_s']:.2f}"),
+        ("physics steps/s", f"{summary['physics_steps_per_s']:,.0f}"),
+        *((f"mean {k}", f"{v:.3f}") for k, v in sorted(summary.get("task_metrics_mean", {}).items())),
+        ("compile (s)", f"{summary['compile_s']:.1f}"),
+        *((("time parts (s)", ", ".join(f"{k} {v:.1f}" for k, v in summary["parts_s"].items())),)
+          if "parts_s" in summary else ()),
+        ("device", summary["device"]),
+        ("dataset", f"{summary['out']} ({summary['dataset_mb']:.1f} MB)"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)

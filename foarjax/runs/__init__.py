@@ -1,0 +1,1 @@
+"""Run folders: config and metrics files, sharded checkpoints, exports."""

@@ -1,0 +1,1 @@
+"""Training: the jitted step, optimizer and EMA, batches, the loop, its reports."""
