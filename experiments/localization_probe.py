@@ -9,8 +9,8 @@ action range would be. The policy trains on ``--scenes`` fixed scenes (0: a fres
 and is scored by the DDIM sample's first-action position error on held-out scenes (and on its
 training scenes), against the error of ignoring the cloud (predicting the mean position).
 
-The grasp fails beyond ~16 mm of sideways error (docs/tasks.md), so the question is whether the
-error gets below that, and after how many samples.
+The grasp fails beyond ~16 mm of sideways error (experiments/results/task_measurements.md), so the question
+is whether the error gets below that, and after how many samples.
 
     python experiments/localization_probe.py --policy rise --preset small --steps 2000 --batch 16 \
         --scenes 50 --out runs/localization_probe
