@@ -77,6 +77,9 @@ def main(argv=None) -> int:
     print(f"{trained.policy.name} on {trained.task}, step {trained.step}, {summary['all']['frames']} steps of {which}")
     print(format_table(summary))
     print(f"wrote {out}")
+    note = artifacts.short_run_note(int(trained.step), "position errors of many centimetres")
+    if note:
+        print(note)
     return 0
 
 

@@ -146,6 +146,11 @@ def main(argv=None) -> int:
         return exit_code(err.signum)
     print(output["table"])
     print(f"results in {output['out_dir']}: metrics.json, " + ", ".join(output["files"].values()))
+    from foarjax.runs.artifacts import short_run_note
+
+    note = short_run_note(output["train_step"], "a score near 0")
+    if note:
+        print(note)
     return 0
 
 

@@ -9,7 +9,9 @@
 
 Without a dataset at ``--data`` (default ``data/<task>``) a small one is generated first. The run folder
 (``runs/<task>-<policy>-<preset>-<time>`` by default) gets ``config.json``, ``checkpoints/``,
-``metrics.jsonl`` and ``loss.png``; ``runs/LATEST`` names it. With ``--dry-run`` the model is built
+``metrics.jsonl`` and ``loss.png``; ``runs/LATEST`` names it. A new run of fewer than 2 000 steps (the
+default is 150) keeps only its newest checkpoint (``--run.keep_last=K`` keeps more) and ends with a note
+saying that it is a smoke test and what a real run takes. With ``--dry-run`` the model is built
 abstractly (``jax.eval_shape``, nothing allocated) and the last output line is one JSON object with
 ``params_total`` and ``params_by_module``.
 """
@@ -92,6 +94,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 AUTO_STEPS_CAP = 10**7  # the upper bound of a fitted schedule (``--steps auto``)
+SHORT_RUN_KEEP = 1
+"""Checkpoints a new run of fewer than ``artifacts.SHORT_RUN_STEPS`` steps keeps (the library's default is
+``RunConfig.keep_last``): each one is the whole training state (FoAR ``small``: 268 MB), and such a run is
+a smoke test, so its newest is the only one of use."""
 
 
 def _steps_value(text: str):
@@ -158,6 +164,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"foarjax.train: {err}", file=sys.stderr)
         return exit_code(err.signum)
     print(train_loop.summary_table(summary))
+    loss = summary.get("final", {}).get("loss")  # a resume of a finished run takes no step: no final loss
+    note = run_artifacts.short_run_note(summary["steps"], "a loss far from converged" if loss is None else
+                                        f"a final loss of {loss:.2f}, far from converged,")
+    if note:
+        print(note)
     return 0
 
 
@@ -168,6 +179,8 @@ def _train(args, run_artifacts, train_loop) -> dict:
         run_dir = changes.pop("out_dir", None) or run_artifacts.latest_run()
         cfgs = train_loop.resume_configs(run_dir, changes, args.overrides)
     else:
+        if changes.get("steps", train_loop.RunConfig().steps) < run_artifacts.SHORT_RUN_STEPS:
+            changes["keep_last"] = SHORT_RUN_KEEP  # --run.keep_last=K (applied after) still wins
         cfgs = train_loop.resolve_configs(train_loop.RunConfig(**changes), args.overrides)
     return train_loop.train(cfgs, resume=args.resume, progress=not args.quiet)
 

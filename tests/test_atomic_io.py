@@ -37,3 +37,21 @@ def test_figure(tmp_path):
     out = save_figure_atomic(fig, str(tmp_path / "p.png"))
     assert open(out, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
     assert os.listdir(tmp_path) == ["p.png"]
+
+
+def test_atomic_target_publishes_on_success_only(tmp_path):
+    from foarjax.common.atomic_io import atomic_target
+
+    path = tmp_path / "clip.ply"
+    with atomic_target(str(path)) as tmp:
+        assert tmp.endswith(".ply") and os.path.dirname(tmp) == str(tmp_path)  # the writer sees the extension
+        with open(tmp, "w") as f:
+            f.write("ply\n")
+    assert path.read_text() == "ply\n"
+    assert stat.S_IMODE(os.stat(path).st_mode) & 0o044
+    with pytest.raises(RuntimeError):
+        with atomic_target(str(path)) as tmp:
+            with open(tmp, "w") as f:
+                f.write("half")
+            raise RuntimeError("writer failed")
+    assert path.read_text() == "ply\n" and os.listdir(tmp_path) == ["clip.ply"]

@@ -177,3 +177,49 @@ def test_a_checkpoint_of_the_single_file_format_still_loads(tmp_path):
     json.dump(meta, open(os.path.join(path, "tree.json"), "w"))
     params, _, _ = _tree()
     _assert_trees_equal(checkpoint.load_checkpoint(path).params, params)
+
+
+def _run_with_config_of(tmp_path, weights_cfg, config_cfg):
+    """A run folder holding untrained ``weights_cfg`` weights whose config.json files (the run's and the
+    checkpoint's) describe ``config_cfg``: a checkpoint's arrays copied under another run's config."""
+    from foarjax import sim
+    from foarjax.common.config import to_dict
+    from foarjax.data.pipeline import PipelineConfig
+    from untrained_run import write_untrained_run
+
+    pipeline = PipelineConfig(image_size=weights_cfg.image_size, ft_history=weights_cfg.ft_history,
+                              horizon=weights_cfg.action_horizon)
+    run = write_untrained_run(str(tmp_path), weights_cfg, pipeline, "wipe", sim.make("wipe").cfg, step=3)
+    for path in (os.path.join(run, "config.json"), os.path.join(run, "checkpoints", "ckpt_3", "config.json")):
+        with open(path) as f:
+            config = json.load(f)
+        config["policy"] = to_dict(config_cfg)
+        with open(path, "w") as f:
+            json.dump(config, f)
+    return run
+
+
+def test_weights_of_another_policy_say_config_says_x_weights_are_y(tmp_path, capsys):
+    from foarjax import rollout
+    from foarjax.policy import policy_preset
+    from foarjax.runs.artifacts import load_trained_policy
+
+    run = _run_with_config_of(tmp_path, policy_preset("tiny", "foar"), policy_preset("tiny", "rise"))
+    with pytest.raises(ValueError) as info:
+        load_trained_policy(run)
+    message = str(info.value)
+    assert "config says 'rise', weights are 'foar'" in message and os.path.join(run, "checkpoints") in message
+    assert "load the run folder the weights were trained in" in message
+    assert "\n" not in message and len(message) < 400  # one line, no pytree dump
+    assert rollout.main(["--ckpt", run, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "config says 'rise', weights are 'foar'" in err[0]
+
+
+def test_weights_of_other_sizes_name_their_preset(tmp_path):
+    from foarjax.policy import policy_preset
+    from foarjax.runs.artifacts import load_trained_policy
+
+    run = _run_with_config_of(tmp_path, policy_preset("tiny", "foar"), policy_preset("small", "foar"))
+    with pytest.raises(ValueError, match="config says 'foar', weights are 'foar' of preset 'tiny'"):
+        load_trained_policy(run)

@@ -95,6 +95,7 @@ def test_shapes_and_finite_metrics(reactive_run):
     assert frames.shape == (1, 3, CAMERA.height, CAMERA.width, 3) and frames.dtype == np.uint8
     assert np.all(frames.reshape(3, -1).max(axis=1) > 0), "every inference step's frame was recorded"
     assert out["metrics"]["ft_fault"].tolist() == [0, 0] and out["metrics"]["action_fault"].tolist() == [0, 0]
+    assert out["metrics"]["nonfinite_ft"].tolist() == [0, 0] and out["metrics"]["nonfinite_obs"].tolist() == [0, 0]
 
 
 def test_inference_exactly_every_eighth_step(reactive_run):
@@ -208,6 +209,7 @@ def test_reactive_switches(trained, switch):
         assert not traj["shifted"].any()
         # the NaN readings of the third control step are replaced by the last finite sample and flag the episodes
         assert metrics["ft_fault"].tolist() == [1.0, 1.0]
+        assert metrics["nonfinite_ft"].tolist() == [1.0, 1.0]  # one control step's reading, counted once
         np.testing.assert_array_equal(traj["force_norm"][:, 2], traj["force_norm"][:, 1])
 
 

@@ -66,7 +66,7 @@ def runs(tmp_path_factory):
 
 
 def _refitted_run(run_cfg):
-    """A fitted run whose trial overestimates the rate (0.05 steps/s -> 95 steps, warm-up 9) and whose loop
+    """A fitted run whose trial overestimates the rate (0.05 steps/s -> about 95 steps, warm-up 9) and whose loop
     then runs at a stubbed 0.00175 steps/s: the refit at the warm-up's end (step 9) shortens the schedule
     to 12 steps (9 + int(0.95 * 0.00175 * ~1990 s) for any elapsed time under ~190 s) and keeps the
     warm-up. Also the fixed run it must equal: 12 steps with a warm-up of 9."""
@@ -192,7 +192,11 @@ def test_a_trial_that_misjudges_the_rate_is_refitted_from_the_loop_in_the_warm_u
     """The refit happens at the warm-up's end, keeps its length, and the run equals the fixed run of the
     steps it chose with that warm-up, bit for bit (the learning rate so far depended on the warm-up only)."""
     refitted = runs[3]["refitted"]
-    assert refitted["fit"]["steps"] == 95 and refitted["refit"]["at_step"] == 9
+    # the trial's 0.05 steps/s fit 1 + 0.95 * 0.05 * (the time left) steps: 95 when the first step (its
+    # compilation) took under 21 s, fewer on a loaded machine; far more than the loop then runs, either way
+    fit = refitted["fit"]
+    assert fit["steps"] == train_fit.fitted_steps(1, 0.05, fit["seconds_left"], 10**7) > 12
+    assert refitted["refit"]["at_step"] == 9
     assert refitted["refit"]["steps"] == 12 and refitted["steps"] == 12 and refitted["schedule_done"] == 1.0
     config = artifacts.read_run_config(refitted["run_dir"])
     assert config["run"]["steps"] == 12 and config["train"]["total_steps"] == 12
@@ -314,6 +318,28 @@ def test_cli_parses_flags_and_overrides(capsys):
     assert "config overrides look like" in capsys.readouterr().err
     assert train.main(["--task", "mop", "--quiet"]) == 2
     assert "unknown task 'mop'" in capsys.readouterr().err
+
+
+def test_a_registered_task_resolves_like_a_built_in_one(monkeypatch):
+    """A task added with ``sim.register_task`` (here a toy alias of wipe) passes the trainer's config resolver,
+    from the command line's flags too, and a demonstration request for it; nothing is trained."""
+    from foarjax import sim, train
+    from foarjax.collect import DemoRequest
+    from foarjax.sim.tasks import registry
+
+    monkeypatch.setattr(registry, "_FACTORIES", dict(registry._FACTORIES))  # the registration ends with the test
+    with pytest.raises(ValueError, match="unknown task 'wipe_toy'"):
+        train_loop.resolve_configs(train_loop.RunConfig(task="wipe_toy", preset="tiny"))
+    sim.register_task("wipe_toy", "foarjax.sim.tasks.wipe:make_wipe")
+    assert sim.task_names()[-1] == "wipe_toy" and "wipe_toy" not in sim.TASK_NAMES
+    args = train.parse_args(["--task", "wipe_toy", "--preset", "tiny", "--policy", "rise", "--obs", "state"])
+    cfgs = train_loop.resolve_configs(train_loop.RunConfig(**train.run_changes(args)), args.overrides)
+    assert cfgs.run.task == "wipe_toy" and cfgs.policy.state_dim == sim.make("wipe_toy").state_dim > 0
+    assert DemoRequest(task="wipe_toy", num=1).checked().out == os.path.join("data", "wipe_toy")
+    with pytest.raises(ValueError, match="unknown task 'mop'"):
+        DemoRequest(task="mop").checked()
+    with pytest.raises(ValueError, match="a callable or a 'module:function' path"):
+        sim.register_task("wipe_bad", "make_wipe")
 
 
 def test_cli_resume_of_a_finished_run_runs_no_step(runs, capsys):

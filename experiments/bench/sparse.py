@@ -170,16 +170,15 @@ def main(argv=None):
           f"sites per level (mean)")
     encoder_rows = []
     for method in args.search_methods:
-        kernel_map.SEARCH_METHOD = method
+        method_cfg = dataclasses.replace(cfg, kernel_map_search=method)
         for num_points in args.points:
-            row = {**bench_encoder(cfg, args.batch, num_points, args.repeats),
-                   "search_method": kernel_map.search_method()}
+            row = {**bench_encoder(method_cfg, args.batch, num_points, args.repeats),
+                   "search_method": kernel_map.search_method(method)}
             encoder_rows.append(row)
             levels = " ".join(f"{int(row['mean_counts'][f'stride{s}'])}/{int(row['mean_counts'][f'capacity{s}'])}"
                               for s in cfg.strides)
             print(f"{num_points:>8} {args.batch:>6} {row['search_method']:>14} {row['fwd_bwd_ms']:>11.2f} "
                   f"{row['fwd_ms']:>8.2f} {row['compile_s']:>10.1f}  {levels}")
-    kernel_map.SEARCH_METHOD = None
     print(f"\n{'op':<40} {'voxels':>8} {'C':>4} {'ms':>9}")
     micro_rows = []
     for num_voxels in args.micro_voxels:

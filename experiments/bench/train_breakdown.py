@@ -31,6 +31,7 @@ import json
 import os
 import concurrent.futures
 import time
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -76,9 +77,16 @@ def cost_of(compiled) -> dict:
     return {"gflop": scaled("flops"), "gbytes_accessed": scaled("bytes accessed")}
 
 
-def _fwd_bwd(fn, *args):
+class Program(NamedTuple):
+    """A block's benchmark: ``run()`` calls it (compiling on the first call), ``cost()`` is its ``cost_of``."""
+
+    run: Callable[[], object]
+    cost: Callable[[], dict]
+
+
+def _fwd_bwd(fn, *args) -> Program:
     """jitted value-and-grad of ``sum(fn(*args))`` over every float argument, as a zero-argument callable
-    with ``.cost()`` giving its ``cost_of``."""
+    and its cost."""
     def scalar(*a):
         out = fn(*a)
         return sum(jnp.sum(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(out)
@@ -93,12 +101,11 @@ def _fwd_bwd(fn, *args):
             compiled.append(grad.lower(*args).compile())
         return compiled[0](*args)
 
-    run.cost = lambda: cost_of(compiled[0]) if compiled else cost_of(grad.lower(*args).compile())
-    return run
+    return Program(run, lambda: cost_of(compiled[0]) if compiled else cost_of(grad.lower(*args).compile()))
 
 
 def block_programs(cfg, params: dict, state: dict, obs: dict, actions: jax.Array, key) -> dict:
-    """name -> zero-argument callable running that block's forward+backward (FoAR-family and RISE layouts)."""
+    """name -> ``Program`` running that block's forward+backward (FoAR-family and RISE layouts)."""
     enc, enc_state = params, state
     programs = {}
     if "point_encoder" in enc:
@@ -191,22 +198,19 @@ def compiled_step_variants(pol, cfg, train_state, batches: list[int], methods: l
                            workers: int):
     """Yield ((batch size, search method), synthetic batch, compiled step, compile s) as each compile ends.
 
-    Tracing reads ``kernel_map.SEARCH_METHOD``, so each variant is traced in turn with it set; XLA's
+    Each variant is traced with the method in its config (``point_encoder.kernel_map_search``); XLA's
     compilations then run in up to ``workers`` threads (they release the GIL). A variant is yielded, to be
     timed, as soon as it is compiled, so a run cut off by a time limit still has the first ones.
     """
     lowered = {}
-    saved = kernel_map.SEARCH_METHOD
-    try:
-        for size in batches:
-            batch = synthetic_batch(jax.random.PRNGKey(1), cfg, size, points)
-            step_cfg = TrainConfig(batch_size=size, warmup_steps=10, total_steps=1000, ema=True)
-            for method in methods:
-                kernel_map.SEARCH_METHOD = method
-                step = jax.jit(make_train_step(pol, cfg, step_cfg), donate_argnums=0)  # a fresh trace cache
-                lowered[(size, method)] = (batch, step.lower(train_state, batch))
-    finally:
-        kernel_map.SEARCH_METHOD = saved
+    for size in batches:
+        batch = synthetic_batch(jax.random.PRNGKey(1), cfg, size, points)
+        step_cfg = TrainConfig(batch_size=size, warmup_steps=10, total_steps=1000, ema=True)
+        for method in methods:
+            method_cfg = dataclasses.replace(
+                cfg, point_encoder=dataclasses.replace(cfg.point_encoder, kernel_map_search=method))
+            step = jax.jit(make_train_step(pol, method_cfg, step_cfg), donate_argnums=0)
+            lowered[(size, method)] = (batch, step.lower(train_state, batch))
 
     def compile_one(key):
         start = time.perf_counter()
@@ -289,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = result["blocks"] = []
     for name, fn in block_programs(cfg, state.params, state.model_state, obs, batch["action"],
                                    jax.random.PRNGKey(7)).items():
-        first, ms = median_ms(fn, args.repeats)
+        first, ms = median_ms(fn.run, args.repeats)
         rows.append({"block": name, "fwd_bwd_ms": ms, "first_call_s": first, "share_of_step": ms / step_ms,
                      **fn.cost()})
         print(f"{name}: {ms:.2f} ms", flush=True)

@@ -14,7 +14,7 @@ from typing import Optional
 
 from foarjax.common.atomic_io import folder_bytes
 
-TASKS = ("wipe", "wipe_general", "peel", "chop")
+TASKS = ("wipe", "wipe_general", "peel", "chop")  # the built-in ones (``sim.TASK_NAMES``, without importing MuJoCo)
 DISTURBANCES = ("none", "rewrite", "move", "both")
 
 
@@ -38,8 +38,10 @@ class DemoRequest:
 
     def checked(self) -> "DemoRequest":
         """The request with its defaults filled in; ValueError naming the first bad field otherwise."""
-        if self.task not in TASKS:
-            raise ValueError(f"unknown task {self.task!r}; choose one of {', '.join(TASKS)}")
+        if self.task not in TASKS:  # a task added with sim.register_task, or a typo
+            from foarjax import sim
+
+            sim.check_task_name(self.task)
         for name in ("num", "batch", "steps_per_call", "max_steps"):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -139,7 +141,7 @@ def generate_demos(request: DemoRequest) -> dict:
     from foarjax.sim.scene import SUBSTEPS
 
     start = time.perf_counter()
-    task = build_task(args)
+    task = build_task(request)
     generator_config = {
         "command": "python -m foarjax.demos", "task": request.task, "num": request.num, "seed": request.seed,
         "batch": request.batch, "render": request.render, "disturbance": request.disturbance,

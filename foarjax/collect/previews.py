@@ -65,18 +65,34 @@ def ft_plot(path: str, episode: dict, fps: int, ft_rate: int) -> None:
     save_figure_atomic(fig, path)
 
 
+OPEN3D_LIBRARY_HINT = "apt-get install libusb-1.0-0"
+
+
+def import_open3d():
+    """(open3d, "") or (None, why not): not installed, or installed without its system library libusb-1.0,
+    which Linux machines without USB support lack (then the reason is one line ending with the fix,
+    ``apt-get install libusb-1.0-0``)."""
+    try:
+        import open3d
+    except (OSError, ImportError) as err:
+        # a shared library that fails to load: OSError from open3d's loader ("libusb-1.0.so.0: cannot open
+        # shared object file"), ImportError from an extension module
+        if isinstance(err, OSError) or "shared object" in str(err) or "libusb" in str(err):
+            return None, f"open3d cannot load its system library ({err}); install it: {OPEN3D_LIBRARY_HINT}"
+        return None, "open3d not importable"
+    return open3d, ""
+
+
 def write_point_cloud_ply(path: str, points, colours) -> str:
     """Write (N, 3) float points (m) with (N, 3) uint8 colours as a ``.ply``; returns the writer used.
 
-    open3d writes it when it can be imported; otherwise an ASCII PLY is written by hand.
+    open3d writes it when it can be imported; otherwise an ASCII PLY is written by hand, and the returned
+    writer says why (with the one-line fix when open3d's system library is missing).
     """
     import numpy as np
 
     tmp = f"{path}.partial.ply"
-    try:
-        import open3d as o3d
-    except ImportError:
-        o3d = None
+    o3d, why_not = import_open3d()
     if o3d is not None:
         cloud = o3d.geometry.PointCloud()
         cloud.points = o3d.utility.Vector3dVector(np.asarray(points, np.float64))
@@ -93,7 +109,7 @@ def write_point_cloud_ply(path: str, points, colours) -> str:
             f.write(header)
             for (x, y, z), (r, g, b) in zip(np.asarray(points), np.asarray(colours)):
                 f.write(f"{x:.5f} {y:.5f} {z:.5f} {r} {g} {b}\n")
-        writer = "ascii (open3d not importable)"
+        writer = f"ascii ({why_not})"
     os.replace(tmp, path)
     return writer
 

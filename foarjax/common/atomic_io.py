@@ -1,15 +1,17 @@
 """Atomic file output: write under a temporary name in the target folder, then one ``os.replace``.
 
-A crash or interrupt therefore never leaves a half-written file under the final name. Also
-``folder_bytes``, the size of what was written.
+A crash or interrupt therefore never leaves a half-written file under the final name. Text and JSON
+(``write_text_atomic``, ``write_json_atomic``), figures (``save_figure_atomic``), and any file a library
+writes by path (``atomic_target``: videos, point clouds). Also ``folder_bytes``, the size of what was written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
-from typing import Any
+from typing import Any, Iterator
 
 
 def _temp_path(path: str, suffix: str) -> tuple[int, str]:
@@ -45,20 +47,34 @@ def write_json_atomic(path: str, payload: Any, *, indent: int = 1) -> None:
     write_text_atomic(path, json.dumps(payload, indent=indent) + "\n")
 
 
-def save_figure_atomic(fig, path: str, *, dpi: int = 110) -> str:
-    """Save a matplotlib figure (format from the extension) atomically and close it; returns ``path``."""
-    import matplotlib.pyplot as plt
+@contextlib.contextmanager
+def atomic_target(path: str, suffix: str | None = None) -> Iterator[str]:
+    """A temporary path beside ``path`` (ending in ``suffix``, default ``path``'s extension, so that writers
+    that choose the format by extension keep working) to write to; moved onto ``path`` when the block ends
+    without an error, removed otherwise.
 
-    suffix = os.path.splitext(path)[1] or ".png"
-    fd, tmp = _temp_path(path, suffix)
+        with atomic_target("out/episode.mp4") as tmp:
+            imageio.mimsave(tmp, frames)
+    """
+    fd, tmp = _temp_path(path, os.path.splitext(path)[1] if suffix is None else suffix)
     os.close(fd)
     try:
-        fig.savefig(tmp, dpi=dpi, format=suffix.lstrip("."))
+        yield tmp
         _publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def save_figure_atomic(fig, path: str, *, dpi: int = 110) -> str:
+    """Save a matplotlib figure (format from the extension) atomically and close it; returns ``path``."""
+    import matplotlib.pyplot as plt
+
+    suffix = os.path.splitext(path)[1] or ".png"
+    try:
+        with atomic_target(path, suffix) as tmp:
+            fig.savefig(tmp, dpi=dpi, format=suffix.lstrip("."))
     finally:
         plt.close(fig)
     return path

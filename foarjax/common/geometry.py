@@ -22,6 +22,36 @@ def quat_to_matrix(quat: jnp.ndarray) -> jnp.ndarray:
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
+def quat_mul(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
+    """Hamilton product a * b of (..., 4) quaternions (w, x, y, z): the rotation b, then a."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def quat_conj(q: jnp.ndarray) -> jnp.ndarray:
+    """(..., 4) conjugate (w, -x, -y, -z): the inverse rotation of a unit quaternion."""
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
+
+
+def quat_from_euler(angles: jnp.ndarray) -> jnp.ndarray:
+    """(..., 3) Euler angles (rx, ry, rz) in radians, R = Rz Ry Rx -> (..., 4) quaternion (w, x, y, z)."""
+    half = angles / 2
+    cos, sin = jnp.cos(half), jnp.sin(half)
+    cx, cy, cz = cos[..., 0], cos[..., 1], cos[..., 2]
+    sx, sy, sz = sin[..., 0], sin[..., 1], sin[..., 2]
+    return jnp.stack([cz * cy * cx + sz * sy * sx, cz * cy * sx - sz * sy * cx,
+                      cz * sy * cx + sz * cy * sx, sz * cy * cx - cz * sy * sx], axis=-1)
+
+
+def yaw_quat(yaw: jnp.ndarray) -> jnp.ndarray:
+    """(...) yaw about the world z axis (rad) -> (..., 4) quaternion (w, x, y, z)."""
+    yaw = jnp.asarray(yaw)
+    zero = jnp.zeros_like(yaw)
+    return jnp.stack([jnp.cos(yaw / 2), zero, zero, jnp.sin(yaw / 2)], axis=-1)
+
+
 def euler_to_matrix(angles: jnp.ndarray) -> jnp.ndarray:
     """(..., 3) Euler angles (rx, ry, rz) in radians -> (..., 3, 3) matrix Rz @ Ry @ Rx."""
     rx, ry, rz = angles[..., 0], angles[..., 1], angles[..., 2]
@@ -110,3 +140,45 @@ def ft_sensor_to_camera(force_torque: jnp.ndarray, sensor_quat: jnp.ndarray,
     """(..., 6) sensor-frame wrenches -> camera axes (OpenCV), ``cam_to_world`` (4, 4)."""
     world_to_cam = jnp.swapaxes(cam_to_world[..., :3, :3], -1, -2)
     return rotate_ft(force_torque, world_to_cam @ quat_to_matrix(sensor_quat))
+
+
+# --- stepping towards a goal (the scripted experts' motion) ---
+
+def so3_log(rot: jnp.ndarray) -> jnp.ndarray:
+    """(3, 3) rotation -> (3,) rotation vector (axis times angle, rad)."""
+    cos = jnp.clip((jnp.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
+    angle = jnp.arccos(cos)
+    vee = jnp.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    scale = jnp.where(angle < 1e-6, 0.5, angle / (2.0 * jnp.sin(jnp.maximum(angle, 1e-6))))
+    return vee * scale
+
+
+def so3_exp(w: jnp.ndarray) -> jnp.ndarray:
+    """(3,) rotation vector -> (3, 3) rotation (Rodrigues)."""
+    angle = jnp.linalg.norm(w)
+    axis = w / jnp.maximum(angle, 1e-9)
+    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+
+
+def move_towards(current: jnp.ndarray, goal: jnp.ndarray, max_step: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Step the vector ``current`` towards ``goal`` by at most ``max_step`` (Euclidean); -> (new, reached),
+    ``reached`` when the goal was within the step (then ``new`` is exactly ``goal``)."""
+    delta = goal - current
+    dist = jnp.linalg.norm(delta)
+    reached = dist <= max_step
+    return jnp.where(reached, goal, current + delta * max_step / jnp.maximum(dist, 1e-9)), reached
+
+
+def move_pose_towards(pos, rot, goal_pos, goal_rot, max_step, max_turn):
+    """Step a pose towards a goal: position (3,) by at most ``max_step`` m, rotation (3, 3) by at most
+    ``max_turn`` rad about the axis between them; -> (pos, rot, distance before the step, angle before it).
+    Unlike ``move_towards`` a reached goal is approached by the full step (``pos + delta``), as the wipe
+    expert's demonstrations were made."""
+    delta = goal_pos - pos
+    dist = jnp.linalg.norm(delta)
+    pos = pos + delta * jnp.minimum(1.0, max_step / jnp.maximum(dist, 1e-9))
+    w = so3_log(goal_rot @ rot.T)
+    angle = jnp.linalg.norm(w)
+    rot = so3_exp(w * jnp.minimum(1.0, max_turn / jnp.maximum(angle, 1e-9))) @ rot
+    return pos, rot, dist, angle

@@ -1,6 +1,6 @@
 """Device-side training batches: sample (episode, step) uniformly, build the observation, augment, normalize.
 
-Per sample, all inside one jitted function (batch keys as in docs/interfaces.md):
+Per sample, all inside one jitted function (batch keys as in docs/reference/dataset.md):
 
 - depth (mm) -> camera-frame points (``foarjax.common.camera.depth_to_points``), colours from the RGB frame,
   workspace crop by mask (static N = H·W points, or ``num_points`` drawn from the valid ones);

@@ -1,6 +1,6 @@
 """The on-disk episode schema: which fields a dataset holds, their per-step shapes, dtypes and rates.
 
-A dataset stores three kinds of fields (see docs/interfaces.md, "sim -> data"):
+A dataset stores three kinds of fields (see docs/reference/dataset.md, "sim -> data"):
 
 - ``"control"`` rate (10 Hz): one row per control step, all episodes concatenated, split by
   ``episode_ends``;

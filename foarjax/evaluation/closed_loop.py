@@ -7,21 +7,26 @@
 
 One compiled loop per batch shape: a ``lax.scan`` over control steps (10 Hz), as one jitted call or as
 chunks of steps (``EvalConfig.steps_per_call``), whose body works on all environments at once (``vmap``
-of the task). At every ``inference_every``-th step a ``lax.cond`` on the scalar step counter renders
-RGB-D, builds the observation, samples the policy and feeds Algorithm 1 (``foarjax.control.on_inference``);
-the other steps skip all of that. A state-observation policy (``policy_cfg.obs == "state"``) renders
-nothing: its observation is ``task.observe_state`` with the F/T history, and no video frames are kept.
-Every step pops the ensemble
-buffers (``control_tick``), holds the previous target where no chunk covers the step, runs 50 MJX
-physics substeps (``task.step``) and pushes the 10 new F/T samples into the history ring.
+of the task). It is made of the calls of ``foarjax.evaluation.interface``: at every ``inference_every``-th
+step a ``lax.cond`` on the scalar step counter builds the observation (``observe``: renders RGB-D, or
+``task.observe_state`` for a state-observation policy, which renders nothing and keeps no video frames),
+samples the policy and feeds Algorithm 1 (``act``); the other steps skip all of that. Every step pops the
+ensemble buffers (``next_target``: the previous target is held where no chunk covers the step), runs 50
+MJX physics substeps (``task.step``) and pushes the 10 new F/T samples into the history (``update_ft``).
 
 F/T. The policy sees what it was trained on: the sensor's reading (load + per-episode bias + noise,
 ``task.ft_reading``), each sample rotated by its own sensor orientation into the camera frame
-(``foarjax.common.geometry.ft_sensor_to_camera``), the last ``policy_cfg.ft_history`` samples oldest first, normalized by
-``build_observation``. Algorithm 1's thresholds use the latest sample with the reading at reset
-subtracted (``tare_thresholds``), as the authors tare their sensor at evaluation start. Non-finite F/T
-samples are replaced by the last finite one (a zero wrench at reset) and flag the episode ``ft_fault``;
-a non-finite action chunk is not added to the buffers and flags ``action_fault``.
+(``foarjax.common.geometry.ft_sensor_to_camera``), the last ``policy_cfg.ft_history`` samples oldest
+first, normalized by ``build_observation``. Algorithm 1's thresholds use the latest sample with the
+reading at reset subtracted (``tare_thresholds``), as the authors tare their sensor at evaluation start.
+
+Non-finite numbers never reach the executed actions. A NaN/Inf F/T sample is replaced by the last finite
+one (a zero wrench at reset), counted in ``nonfinite_ft`` and flags ``ft_fault``. An observation with a
+NaN/Inf entry (a state vector of a diverged simulation, say; a depth pixel without a finite return is
+masked like one with no return) is zeroed before the policy sees it, counted in ``nonfinite_obs``, and
+its chunk is not executed: that environment runs out its earlier chunks, then holds its last target (it
+is not stopped, so its metrics stay comparable). A non-finite chunk or φ from a finite observation is
+not added to the buffers either and flags ``action_fault``.
 """
 
 from __future__ import annotations
@@ -34,11 +39,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from foarjax.common.chunked_loop import ChunkedLoop
-from foarjax.control import Controller, ReactiveConfig, control_tick, init_controller, on_inference, should_infer
-from foarjax.data.normalize import unnormalize_actions
-from foarjax.data.pipeline import build_observation, build_state_observation
-from foarjax.common.camera import camera_intrinsics, camera_to_world
-from foarjax.common.geometry import camera_target_to_world, ft_sensor_to_camera, world_target_to_camera
+from foarjax.control import Controller, ReactiveConfig, init_controller, should_infer
+from foarjax.evaluation.interface import (FTHistory, act, chunk_to_world, fill_nonfinite,  # noqa: F401
+                                          init_ft_history, next_target, observe, push_ft_history, start_ft,
+                                          update_ft, world_to_chunk)
 
 REACTIVE_SWITCHES = {"on": "reactive", "off": "no_reactive", "phi1": "force_phi_one", "detect": "detect"}
 DISTURBANCES = ("none", "rewrite", "move", "rewrite+move")
@@ -112,55 +116,21 @@ def make_eval_task(trained, eval_cfg: EvalConfig):
     return sim.make(trained.task, **overrides)
 
 
-def chunk_to_world(chunk_normalized: jnp.ndarray, norm_stats: dict, cam_to_world: jnp.ndarray) -> jnp.ndarray:
-    """(..., T_a, 10) normalized camera-frame chunk -> world frame, m (6-D rotation re-orthonormalized)."""
-    return camera_target_to_world(unnormalize_actions(chunk_normalized, norm_stats), cam_to_world)
-
-
-def world_to_chunk(chunk_world: jnp.ndarray, norm_stats: dict, cam_to_world: jnp.ndarray) -> jnp.ndarray:
-    """Inverse of ``chunk_to_world`` (for tests and for feeding expert targets to the controller)."""
-    from foarjax.data.normalize import normalize_actions
-
-    return normalize_actions(world_target_to_camera(chunk_world, cam_to_world), norm_stats)
-
-
-def push_ft_history(history: jnp.ndarray, samples: jnp.ndarray) -> jnp.ndarray:
-    """Append ``samples`` (B, S, 6) to the history (B, T_o, 6), dropping the oldest; oldest first."""
-    return jnp.concatenate([history, samples], axis=1)[:, samples.shape[1]:]
-
-
-def init_ft_history(samples: jnp.ndarray, length: int) -> jnp.ndarray:
-    """History (B, length, 6) ending with ``samples`` (B, S, 6), left-padded by repeating the first sample
-    (the training pipeline pads an episode's start the same way)."""
-    padded = jnp.concatenate([jnp.repeat(samples[:, :1], length, axis=1), samples], axis=1)
-    return padded[:, -length:]
-
-
-def fill_nonfinite(samples: jnp.ndarray, previous: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Replace non-finite samples (B, S, 6) by the last finite one before them (``previous`` (B, 6) for
-    the first). Returns (filled samples, (B,) bool: some sample was non-finite)."""
-    finite = jnp.all(jnp.isfinite(samples), axis=-1)  # (B, S)
-    stacked = jnp.concatenate([previous[:, None], samples], axis=1)
-    index = jnp.where(jnp.concatenate([jnp.ones_like(finite[:, :1]), finite], axis=1),
-                      jnp.arange(stacked.shape[1])[None], 0)
-    source = jax.lax.cummax(index, axis=1)[:, 1:]
-    return jnp.take_along_axis(stacked, source[..., None], axis=1), ~jnp.all(finite, axis=1)
-
-
 class LoopCarry(NamedTuple):
-    """The scan carry. states: batched task ``State``; ctrl: Algorithm 1's state; ft_history (B, T_o, 6)
-    camera frame, N and N·m (unnormalized); ft_last (B, 6) newest finite reading, sensor frame; ft_tare
-    (B, 6) subtracted before the thresholds; phi_pred (B,) newest raw prediction; ft_fault, action_fault
-    (B,) bool, sticky; frames (F, V, H, W, 3) uint8 RGB at inference steps; inferences () int32."""
+    """The scan carry. states: batched task ``State``; ctrl: Algorithm 1's state; ft: the F/T history
+    (``interface.FTHistory``: camera-frame samples, newest finite reading, tare); phi_pred (B,) newest raw
+    prediction; ft_fault, action_fault (B,) bool, sticky; nonfinite_ft (B,) int32 control steps whose F/T
+    reading had a non-finite sample; nonfinite_obs (B,) int32 inference steps whose observation was not
+    finite; frames (F, V, H, W, 3) uint8 RGB at inference steps; inferences () int32."""
 
     states: object
     ctrl: Controller
-    ft_history: jnp.ndarray
-    ft_last: jnp.ndarray
-    ft_tare: jnp.ndarray
+    ft: FTHistory
     phi_pred: jnp.ndarray
     ft_fault: jnp.ndarray
     action_fault: jnp.ndarray
+    nonfinite_ft: jnp.ndarray
+    nonfinite_obs: jnp.ndarray
     frames: jnp.ndarray
     inferences: jnp.ndarray
 
@@ -186,7 +156,9 @@ def _check_compatible(task, trained, reactive: ReactiveConfig) -> None:
 def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarray], dict]:
     """``run(keys (B, 2)) -> dict`` of numpy-convertible arrays (one compile per B):
 
-    metrics: task metrics of the final state (B,) each, plus ft_fault and action_fault (0/1).
+    metrics: task metrics of the final state (B,) each, plus ft_fault and action_fault (0/1), nonfinite_ft
+    (control steps whose F/T reading had a NaN/Inf sample) and nonfinite_obs (inference steps whose
+    observation held NaN/Inf; that step's chunk was not executed), counts as float32.
     diagnostics: ``task.episode_diagnostics`` of the final state (B,) each (wipe: grasp_height).
     trajectory (B, T) unless noted: phi (the φ Algorithm 1 used, after the mode's override), phi_pred
     (raw prediction), force_norm, torque_norm (latest tared sample, N and N·m), action (B, T, 10) executed
@@ -203,47 +175,24 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
     reactive = eval_cfg.reactive
     _check_compatible(task, trained, reactive)
     sample = trained.policy.sample_fn(policy_cfg)
-    pipeline_cfg, norm_stats = trained.pipeline_cfg, trained.norm_stats
     num_steps = int(eval_cfg.max_steps or task.cfg.episode_steps)
     every = reactive.inference_every
     num_frames = -(-num_steps // every)
     cam_cfg = task.camera_config()
-    cam_to_world, intrinsics = camera_to_world(cam_cfg), camera_intrinsics(cam_cfg)
     history_len = policy_cfg.ft_history
-
-    def tcp_pos(states):
-        return jax.vmap(lambda s: s.data.site_xpos[task.robot.tcp_site])(states)
-
-    def read_camera_ft(states, previous):
-        reading, bad = fill_nonfinite(jax.vmap(task.ft_reading)(states), previous)
-        return reading, ft_sensor_to_camera(reading, states.ft_quat, cam_to_world), bad
-
-    def observe(carry: LoopCarry, t, render_keys, key_obs):
-        """The policy's observation and the RGB frame (None for state observations: nothing is rendered)."""
-        if policy_cfg.obs == "state":
-            return build_state_observation(jax.vmap(task.observe_state)(carry.states), carry.ft_history,
-                                           norm_stats), None
-        batch = carry.phi_pred.shape[0]
-        rgb, depth = jax.vmap(task.render)(carry.states, jax.vmap(lambda k: jax.random.fold_in(k, t))(render_keys))
-        return build_observation(rgb, depth, jnp.broadcast_to(intrinsics, (batch, 3, 3)),
-                                 jnp.broadcast_to(cam_to_world, (batch, 4, 4)), carry.ft_history, pipeline_cfg,
-                                 norm_stats, key_obs), rgb
 
     def infer(carry: LoopCarry, t, weights, render_keys, policy_key):
         key_obs, key_sample = jax.random.split(jax.random.fold_in(policy_key, t))
-        obs, rgb = observe(carry, t, render_keys, key_obs)
-        phi, chunk = sample(weights[0], weights[1], obs, key_sample)
-        chunk = chunk_to_world(chunk.astype(jnp.float32), norm_stats, cam_to_world)
-        phi = phi.astype(jnp.float32)
-        usable = jnp.all(jnp.isfinite(chunk), axis=(1, 2)) & jnp.isfinite(phi)
-        latest = carry.ft_last - carry.ft_tare
-        ctrl = on_inference(carry.ctrl, jnp.where(usable, phi, 0.0), jnp.where(usable[:, None, None], chunk, 0.0),
-                            latest[:, :3], latest[:, 3:], tcp_pos(carry.states), mask=usable)
+        seen = observe(task, trained, carry.states, carry.ft,
+                       jax.vmap(lambda k: jax.random.fold_in(k, t))(render_keys), key_obs)
+        phi, chunk = sample(weights[0], weights[1], seen.obs, key_sample)
+        ctrl, used = act(task, trained, carry.ctrl, carry.states, carry.ft, phi, chunk, mask=seen.finite)
         frames = carry.frames
-        if frames.shape[1] > 0 and rgb is not None:
-            frames = frames.at[t // every].set(rgb[:frames.shape[1]])
-        return carry._replace(ctrl=ctrl, phi_pred=jnp.where(usable, phi, carry.phi_pred),
-                              action_fault=carry.action_fault | ~usable, frames=frames,
+        if frames.shape[1] > 0 and seen.rgb is not None:
+            frames = frames.at[t // every].set(seen.rgb[:frames.shape[1]])
+        return carry._replace(ctrl=ctrl, phi_pred=jnp.where(used, phi.astype(jnp.float32), carry.phi_pred),
+                              action_fault=carry.action_fault | (seen.finite & ~used),
+                              nonfinite_obs=carry.nonfinite_obs + (~seen.finite).astype(jnp.int32), frames=frames,
                               inferences=carry.inferences + 1), jnp.ones((), bool)
 
     def skip(carry, t, weights, render_keys, policy_key):
@@ -252,13 +201,12 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
     def control_step(carry: LoopCarry, t, weights, render_keys, policy_key):
         carry, inferred = jax.lax.cond(should_infer(reactive, t), infer, skip, carry, t, weights, render_keys,
                                        policy_key)
-        action, valid, ctrl = control_tick(carry.ctrl)
-        action = jnp.where(valid[:, None], action, carry.states.prev_target)
+        action, valid, ctrl = next_target(carry.ctrl, carry.states)
         states = jax.vmap(task.step)(carry.states, action)
-        reading, ft_camera, bad = read_camera_ft(states, carry.ft_last)
-        latest = reading[:, -1] - carry.ft_tare
-        carry = carry._replace(states=states, ctrl=ctrl, ft_history=push_ft_history(carry.ft_history, ft_camera),
-                               ft_last=reading[:, -1], ft_fault=carry.ft_fault | bad)
+        ft, ft_camera = update_ft(task, carry.ft, states)
+        latest = ft.latest - ft.tare
+        carry = carry._replace(states=states, ctrl=ctrl, ft=ft, ft_fault=carry.ft_fault | ft.bad,
+                               nonfinite_ft=carry.nonfinite_ft + ft.bad.astype(jnp.int32))
         record = {"phi": ctrl.phi, "phi_pred": carry.phi_pred, "force_norm": jnp.linalg.norm(latest[:, :3], axis=-1),
                   "torque_norm": jnp.linalg.norm(latest[:, 3:], axis=-1), "action": action, "valid": valid,
                   "shifted": ctrl.shifted, "use_contact": ctrl.use_contact,
@@ -273,16 +221,13 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
         reset_keys, render_keys = split[:, 0], split[:, 1]
         policy_key = jax.random.fold_in(keys[0], _POLICY_KEY_SALT)
         states = jax.vmap(task.reset)(reset_keys)
-        zero = jnp.zeros((batch, 6), jnp.float32)
-        reading, ft_camera, bad = read_camera_ft(states, zero)
-        tare = jnp.mean(reading, axis=1) if eval_cfg.tare_thresholds else zero
+        ft = start_ft(task, states, history_len, tare=eval_cfg.tare_thresholds)
         videos = min(eval_cfg.video_episodes, batch) if policy_cfg.obs != "state" else 0
         carry = LoopCarry(
-            states=states, ctrl=init_controller(reactive, batch), ft_history=init_ft_history(ft_camera, history_len),
-            ft_last=reading[:, -1], ft_tare=tare, phi_pred=jnp.zeros((batch,), jnp.float32), ft_fault=bad,
-            action_fault=jnp.zeros((batch,), bool),
-            frames=jnp.zeros((num_frames, videos, cam_cfg.height, cam_cfg.width, 3), jnp.uint8),
-            inferences=jnp.zeros((), jnp.int32))
+            states=states, ctrl=init_controller(reactive, batch), ft=ft, phi_pred=jnp.zeros((batch,), jnp.float32),
+            ft_fault=ft.bad, action_fault=jnp.zeros((batch,), bool), nonfinite_ft=ft.bad.astype(jnp.int32),
+            nonfinite_obs=jnp.zeros((batch,), jnp.int32), inferences=jnp.zeros((), jnp.int32),
+            frames=jnp.zeros((num_frames, videos, cam_cfg.height, cam_cfg.width, 3), jnp.uint8))
         return carry, ((params, model_state), render_keys, policy_key)
 
     def body(carry, t, extras):
@@ -290,7 +235,9 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
 
     def finish(carry, traj, extras, params, model_state, keys):
         metrics = dict(jax.vmap(task.metrics)(carry.states), ft_fault=carry.ft_fault.astype(jnp.float32),
-                       action_fault=carry.action_fault.astype(jnp.float32))
+                       action_fault=carry.action_fault.astype(jnp.float32),
+                       nonfinite_ft=carry.nonfinite_ft.astype(jnp.float32),
+                       nonfinite_obs=carry.nonfinite_obs.astype(jnp.float32))
         diagnostics = jax.vmap(task.episode_diagnostics)(carry.states)
         traj = dict(traj)
         inferred = traj.pop("inferred")
@@ -298,7 +245,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
         trajectory["inferred"] = inferred
         out = {"metrics": metrics, "diagnostics": diagnostics, "trajectory": trajectory,
                "frames": jnp.swapaxes(carry.frames, 0, 1),
-               "inference_count": carry.inferences, "ft_history": carry.ft_history}
+               "inference_count": carry.inferences, "ft_history": carry.ft.camera}
         if eval_cfg.record_ft:
             out["ft_samples"] = jnp.swapaxes(traj["ft_samples"], 0, 1)
         return out

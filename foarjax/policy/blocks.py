@@ -1,6 +1,6 @@
 """Observation encoders shared by FoAR and its baselines: point branch, force branch, contact predictor.
 
-Inputs follow docs/interfaces.md: clouds (B, N, 3) camera frame in metres with colours in [0, 1] and a
+Inputs follow docs/reference/dataset.md: clouds (B, N, 3) camera frame in metres with colours in [0, 1] and a
 validity mask, F/T (B, T_o, 6) normalized in the camera frame (oldest first), images (B, H, W, 3) in
 [0, 1]. All functions are pure and jittable; ``cfg`` is a static ``PolicyConfig``.
 """

@@ -7,7 +7,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Literal, NamedTuple, Optional
 
 from foarjax.common.config import lookup_preset
 from foarjax.policy.diffusion import DiffusionConfig
@@ -19,6 +19,34 @@ from foarjax.nn.unet1d import UNet1DConfig
 
 POLICY_NAMES = ("foar", "rise", "force_token", "force_concat", "foar_3dcls", "foar_mlp", "foar_detect", "dp")
 OBS_MODES = ("pointcloud", "state")
+FORCE_ENCODERS = ("none", "token", "transformer", "mlp")
+CONTACT_GATES = ("none", "predicted", "detected")
+PREDICTOR_INPUTS = ("none", "observation", "scene_feature")
+
+
+class Variant(NamedTuple):
+    """What a policy name means: its family (the module that builds it) and the defaults of the variant
+    fields of ``PolicyConfig`` (``force_encoder``, ``contact_gate``, ``predictor_input``)."""
+
+    family: str
+    force_encoder: str
+    contact_gate: str = "none"
+    predictor_input: str = "none"
+
+
+VARIANTS = {
+    "foar": Variant("foar", "transformer", "predicted", "observation"),
+    "foar_mlp": Variant("foar", "mlp", "predicted", "observation"),
+    "foar_3dcls": Variant("foar", "transformer", "predicted", "scene_feature"),
+    "foar_detect": Variant("foar", "transformer", "detected"),
+    "force_concat": Variant("foar", "transformer"),
+    "rise": Variant("rise", "none"),
+    "force_token": Variant("rise", "token"),
+    "dp": Variant("dp", "none"),
+}
+# The force encoders each family's module builds: foar = a separate force branch fused beside h_s;
+# rise = one transformer over the scene tokens (and the F/T tokens with "token"); dp = the image alone.
+FAMILY_FORCE_ENCODERS = {"foar": ("transformer", "mlp"), "rise": ("none", "token"), "dp": ("none",)}
 FT_RATES_HZ = (2, 10, 100)
 FT_SENSOR_RATE_HZ = 100
 
@@ -27,15 +55,24 @@ FT_SENSOR_RATE_HZ = 100
 class PolicyConfig:
     """Static sizes and loss weights of a policy.
 
-    name: one of POLICY_NAMES. ``point_encoder``: the sparse ResNet14 (its out_channels must equal
+    name: one of POLICY_NAMES, the policy's identity (checkpoints, reports) and family (``VARIANTS``). How F/T
+    enters is chosen by three fields whose default (None) is the name's (``VARIANTS``), so that a config saved
+    before they existed means what it meant: ``force_encoder`` "none" (no F/T input), "token" (per-sample F/T
+    MLP tokens join the scene tokens in one transformer), "transformer" (those tokens read out by a force
+    transformer of their own -> h_f) or "mlp" (h_f from an MLP, see ``force_mlp_pool``); ``contact_gate``
+    (with a separate force branch) "none" (h = [h_s ; h_f]), "predicted" (h = [h_s ; phi h_f + (1 - phi) h*],
+    phi = sigmoid of a learned logit trained with the BCE) or "detected" (phi = 1[|F| or |tau| above its
+    threshold] on the newest F/T sample, nothing learned); ``predictor_input`` (with "predicted") "observation"
+    (ResNet18 on the RGB frame, or an MLP on the state with state observations, beside an MLP on the flattened
+    F/T) or "scene_feature" (a linear layer on h_s). ``point_encoder``: the sparse ResNet14 (its out_channels must equal
     ``transformer.d_model``). ``transformer``: shared shape of the point and force transformers.
     ``force_mlp_widths``: hidden widths of the per-sample F/T MLP (6 -> 64 -> 128 -> d_model).
     ``ft_history``: F/T samples T_o at the sensor's 100 Hz; ``ft_rate_hz`` 2/10/100 keeps every
     (100 / rate)-th of them, ending at the newest. ``predictor_force_widths``: MLP on the flattened F/T
     in the contact predictor (paper (128, 512); the authors' code (128, 256)). ``alpha``: BCE weight
-    (paper 0.1, code 10). ``force_mlp_pool`` (foar_mlp only): "mean" = per-sample MLP then mean over
+    (paper 0.1, code 10). ``force_mlp_pool`` (force_encoder "mlp" only): "mean" = per-sample MLP then mean over
     time, "flatten" = MLP on the flattened history. ``contact_force_threshold``/``contact_torque_threshold``
-    (foar_detect only, N and N·m) with ``ft_force_scale``/``ft_torque_scale`` undoing the F/T
+    (contact_gate "detected" only, N and N·m) with ``ft_force_scale``/``ft_torque_scale`` undoing the F/T
     normalization. ``compute_dtype``: dtype of the forward pass (params are stored in float32).
 
     ``obs``: "pointcloud" (the paper: sparse encoder + point transformer -> h_s; the contact predictor and
@@ -71,15 +108,17 @@ class PolicyConfig:
     obs: Literal["pointcloud", "state"] = "pointcloud"
     state_dim: int = 0
     state_encoder_widths: tuple[int, ...] = (256, 256)
+    force_encoder: Optional[Literal["none", "token", "transformer", "mlp"]] = None
+    contact_gate: Optional[Literal["none", "predicted", "detected"]] = None
+    predictor_input: Optional[Literal["none", "observation", "scene_feature"]] = None
 
     def __post_init__(self):
+        self._resolve_variant()
         if self.obs not in OBS_MODES:
             raise ValueError(f"obs must be one of {list(OBS_MODES)}, got {self.obs!r}")
         if self.state_dim < 0 or not self.state_encoder_widths:
             raise ValueError(f"state_dim must be >= 0 and state_encoder_widths non-empty, got {self.state_dim}, "
                              f"{self.state_encoder_widths}")
-        if self.name not in POLICY_NAMES:
-            raise ValueError(f"unknown policy {self.name!r}; known: {list(POLICY_NAMES)}")
         if self.ft_rate_hz not in FT_RATES_HZ:
             raise ValueError(f"ft_rate_hz must be one of {FT_RATES_HZ}, got {self.ft_rate_hz}")
         if self.ft_history < 1:
@@ -99,6 +138,39 @@ class PolicyConfig:
         if not self.predictor_force_widths or not self.force_mlp_widths:
             raise ValueError("predictor_force_widths and force_mlp_widths must be non-empty")
         self.head_config(1)  # validates the head sizes and the horizon
+
+    def _resolve_variant(self) -> None:
+        """Fill the variant fields left None from ``VARIANTS[name]`` and check that they fit together."""
+        if self.name not in POLICY_NAMES:
+            raise ValueError(f"unknown policy {self.name!r}; known: {list(POLICY_NAMES)}")
+        variant = VARIANTS[self.name]
+        for field, known in (("force_encoder", FORCE_ENCODERS), ("contact_gate", CONTACT_GATES),
+                             ("predictor_input", PREDICTOR_INPUTS)):
+            if getattr(self, field) is None:
+                object.__setattr__(self, field, getattr(variant, field))  # frozen: set once, while building
+            elif getattr(self, field) not in known:
+                raise ValueError(f"{field} must be one of {list(known)}, got {getattr(self, field)!r}")
+        if self.force_encoder not in FAMILY_FORCE_ENCODERS[variant.family]:
+            raise ValueError(f"policy {self.name!r} cannot use force_encoder={self.force_encoder!r} (its family "
+                             f"builds {list(FAMILY_FORCE_ENCODERS[variant.family])}); choose the policy with "
+                             "that layout by name")
+        if self.contact_gate != "none" and self.force_encoder not in ("transformer", "mlp"):
+            raise ValueError(f"contact_gate={self.contact_gate!r} gates a separate force branch: it needs "
+                             f"force_encoder 'transformer' or 'mlp', not {self.force_encoder!r}")
+        if (self.contact_gate == "predicted") != (self.predictor_input != "none"):
+            raise ValueError(f"predictor_input={self.predictor_input!r} does not fit contact_gate="
+                             f"{self.contact_gate!r}: a predicted gate needs 'observation' or 'scene_feature', "
+                             "the other gates 'none'")
+
+    @property
+    def family(self) -> str:
+        """The module that builds this policy: "foar" (separate force branch), "rise" or "dp"."""
+        return VARIANTS[self.name].family
+
+    @property
+    def has_learned_predictor(self) -> bool:
+        """True when phi comes from a contact predictor with parameters, trained with the BCE term."""
+        return self.contact_gate == "predicted"
 
     @property
     def ft_stride(self) -> int:
@@ -138,13 +210,16 @@ def small(name: str = "foar") -> PolicyConfig:
 
 
 def tiny(name: str = "foar") -> PolicyConfig:
-    """Few channels, short F/T history and 32x32 images for tests: init + loss + sample in seconds on a CPU."""
+    """Few channels, short F/T history and 32x32 images for tests: init + loss + sample in seconds on a CPU.
+
+    Every network is narrow, the ResNet18 included (16 channels in every stage, GroupNorm of one group):
+    FoAR has 0.16 M parameters, ``dp`` 0.09 M (``python -m foarjax.train --preset tiny --dry-run``)."""
     # d_model 24: the sparse positional encoding needs per-axis widths that are even (8/8/8).
     return PolicyConfig(name=name, point_encoder=dataclasses.replace(sparse_encoder_preset("tiny"), out_channels=24),
                         transformer=TransformerConfig(d_model=24, num_heads=2, num_encoder_layers=1,
                                                       num_decoder_layers=1, dim_feedforward=32, dropout=0.0),
                         force_mlp_widths=(8, 16), ft_history=20, image_size=32,
-                        predictor_force_widths=(16, 16),
+                        image_encoder=ResNet18Config(widths=(16, 16, 16, 16)), predictor_force_widths=(16, 16),
                         head_step_embed_dim=16, head_down_dims=(16, 32), head_kernel_size=3)
 
 

@@ -1,10 +1,13 @@
-"""FoAR and the variants that keep its two-transformer layout.
+"""FoAR and the variants that keep its two-transformer layout (the "foar" family of ``policy.config.VARIANTS``).
 
     foar          h = [h_s ; phi h_f + (1 - phi) h*], phi = sigmoid(predictor(image, F/T)), trained with BCE
     foar_mlp      as foar, but h_f from an MLP instead of the force transformer (cfg.force_mlp_pool)
     foar_3dcls    as foar, but phi = sigmoid(linear(h_s)) (predicted from the point feature)
     foar_detect   as foar, but phi = 1[|F| > 8 N or |tau| > 5 N m] on the newest F/T sample; no BCE
     force_concat  h = [h_s ; h_f], no gating (RISE force-concat); phi reported as 0
+
+The config's ``force_encoder`` ("transformer" | "mlp"), ``contact_gate`` ("none" | "predicted" | "detected")
+and ``predictor_input`` ("observation" | "scene_feature") choose among these; each name sets its defaults.
 
 h_s: sparse ResNet14 tokens -> point transformer readout (state observations: an MLP over the state); h_f: per-sample F/T MLP tokens with 1-D
 sinusoidal positions -> force transformer readout. phi is not detached: the action loss trains the
@@ -20,10 +23,10 @@ from foarjax.nn import init_random
 from foarjax.nn.dense import dense, init_dense
 from foarjax.nn.transformer import init_transformer
 from foarjax.policy import blocks
-from foarjax.policy.config import PolicyConfig
+from foarjax.policy.config import VARIANTS, PolicyConfig
 from foarjax.policy.core import Encoding, Policy
 
-FAMILY = ("foar", "foar_mlp", "foar_3dcls", "foar_detect", "force_concat")
+FAMILY = tuple(name for name, variant in VARIANTS.items() if variant.family == "foar")
 
 
 def init_encoder(key, cfg: PolicyConfig) -> tuple[dict, dict]:
@@ -35,19 +38,19 @@ def init_encoder(key, cfg: PolicyConfig) -> tuple[dict, dict]:
         point_params, point_state = blocks.init_point_encoder(keys[0], cfg)
         params = {"point_encoder": point_params, "point_transformer": init_transformer(keys[1], cfg.transformer)}
         state = {"point_encoder": point_state}
-    if cfg.name == "foar_mlp" and cfg.force_mlp_pool == "flatten":
+    if cfg.force_encoder == "mlp" and cfg.force_mlp_pool == "flatten":
         params["force_encoder"] = blocks.init_mlp(keys[2], cfg.ft_tokens * 6, cfg.force_mlp_widths + (d,),
                                                   layer_norm_each=True)
     else:
         params["force_encoder"] = blocks.init_force_encoder(keys[2], cfg)
-    if cfg.name != "foar_mlp":
+    if cfg.force_encoder == "transformer":
         params["force_transformer"] = init_transformer(keys[3], cfg.transformer)
-    if cfg.name in ("foar", "foar_mlp"):
+    if cfg.predictor_input == "observation":
         init_predictor = blocks.init_state_contact_predictor if cfg.obs == "state" else blocks.init_contact_predictor
         params["contact_predictor"], state["contact_predictor"] = init_predictor(keys[4], cfg)
-    elif cfg.name == "foar_3dcls":
+    elif cfg.predictor_input == "scene_feature":
         params["contact_predictor"] = {"head": init_dense(keys[4], d, 1)}
-    if cfg.name != "force_concat":
+    if cfg.contact_gate != "none":
         params["fusion"] = {"flat_embed": init_random.normal(keys[5], (d,))}
     return params, state
 
@@ -57,7 +60,7 @@ def cond_dim(cfg: PolicyConfig) -> int:
 
 
 def _force_feature(params, cfg: PolicyConfig, ft, key, train) -> jax.Array:
-    if cfg.name == "foar_mlp":
+    if cfg.force_encoder == "mlp":
         if cfg.force_mlp_pool == "flatten":
             flat = blocks.subsample_ft(cfg, ft).reshape(ft.shape[0], -1)
             return blocks.mlp(params["force_encoder"], flat, relu_last=True)
@@ -83,18 +86,18 @@ def encode(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
     ft = obs["ft"].astype(dtype)
     h_f = _force_feature(params, cfg, ft, key_force, train)
     batch = h_s.shape[0]
-    if cfg.name == "force_concat":
+    if cfg.contact_gate == "none":
         return Encoding(jnp.concatenate([h_s, h_f], axis=-1), None, jnp.zeros((batch,), jnp.float32), new_state)
 
     logit = None
-    if cfg.name in ("foar", "foar_mlp") and cfg.obs == "state":
+    if cfg.predictor_input == "observation" and cfg.obs == "state":
         logit = blocks.state_contact_predictor_logit(params["contact_predictor"], cfg, obs["state"].astype(dtype), ft)
-    elif cfg.name in ("foar", "foar_mlp"):
+    elif cfg.predictor_input == "observation":
         logit, predictor_state = blocks.contact_predictor_logit(
             params["contact_predictor"], state["contact_predictor"], cfg, obs["image"].astype(dtype), ft,
             train=train)
         new_state["contact_predictor"] = predictor_state
-    elif cfg.name == "foar_3dcls":
+    elif cfg.predictor_input == "scene_feature":
         logit = dense(params["contact_predictor"]["head"], h_s)[:, 0]
     if logit is None:
         phi = blocks.detect_contact(cfg, obs["ft"])

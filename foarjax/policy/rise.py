@@ -6,6 +6,7 @@
 With state observations (``cfg.obs == "state"``) an MLP over the state replaces the point branch: RISE's h
 is that feature, and force_token reads out one state token beside the F/T tokens.
 
+The config's ``force_encoder`` chooses between them: "none" (rise) or "token" (force_token).
 Neither has a contact predictor; phi is reported as 0 (the reactive controller then always uses
 its non-contact buffer, i.e. plain temporal ensembling).
 """
@@ -17,7 +18,7 @@ import jax.numpy as jnp
 
 from foarjax.nn.transformer import init_transformer
 from foarjax.policy import blocks
-from foarjax.policy.config import PolicyConfig
+from foarjax.policy.config import VARIANTS, PolicyConfig
 from foarjax.policy.core import Encoding, Policy
 
 
@@ -25,13 +26,13 @@ def init_encoder(key, cfg: PolicyConfig) -> tuple[dict, dict]:
     keys = jax.random.split(key, 3)
     if cfg.obs == "state":
         params, state = {"state_encoder": blocks.init_state_encoder(keys[0], cfg)}, {}
-        if cfg.name == "force_token":
+        if cfg.force_encoder == "token":
             params["force_encoder"] = blocks.init_force_encoder(keys[2], cfg)
             params["token_transformer"] = init_transformer(keys[1], cfg.transformer)
         return params, state
     point_params, point_state = blocks.init_point_encoder(keys[0], cfg)
     params = {"point_encoder": point_params}
-    if cfg.name == "rise":
+    if cfg.force_encoder == "none":
         params["point_transformer"] = init_transformer(keys[1], cfg.transformer)
     else:
         params["force_encoder"] = blocks.init_force_encoder(keys[2], cfg)
@@ -45,7 +46,7 @@ def cond_dim(cfg: PolicyConfig) -> int:
 
 def _encode_state(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
     h = blocks.state_feature(params["state_encoder"], obs["state"].astype(jnp.dtype(cfg.compute_dtype)))
-    if cfg.name == "force_token":  # the state feature is one token (no position) beside the F/T tokens
+    if cfg.force_encoder == "token":  # the state feature is one token (no position) beside the F/T tokens
         f_tokens, f_pos, f_valid = blocks.force_tokens(params["force_encoder"], cfg,
                                                        obs["ft"].astype(jnp.dtype(cfg.compute_dtype)))
         tokens = jnp.concatenate([h[:, None], f_tokens], axis=1)
@@ -60,7 +61,7 @@ def encode(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
         return _encode_state(params, state, cfg, obs, key, train)
     tokens, pos, valid, point_state = blocks.point_tokens(params["point_encoder"], state["point_encoder"], cfg,
                                                           obs, train=train)
-    if cfg.name == "rise":
+    if cfg.force_encoder == "none":
         h = blocks.readout(params["point_transformer"], cfg, tokens, pos, valid, key, train,
                            name="point_transformer")
     else:
@@ -73,4 +74,4 @@ def encode(params, state, cfg: PolicyConfig, obs, key, train: bool) -> Encoding:
 
 
 POLICIES = {name: Policy(name=name, init_encoder=init_encoder, encode=encode, cond_dim=cond_dim)
-            for name in ("rise", "force_token")}
+            for name, variant in VARIANTS.items() if variant.family == "rise"}

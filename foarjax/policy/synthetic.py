@@ -1,4 +1,4 @@
-"""Synthetic observation/training batches with the shapes and value ranges of docs/interfaces.md.
+"""Synthetic observation/training batches with the shapes and value ranges of docs/reference/dataset.md.
 
 For smoke tests, benchmarks and dry runs without a dataset: clouds are points on a few planes in
 front of the camera (a table, a board, a box face), so the voxel and token counts resemble a cropped

@@ -41,6 +41,25 @@ DEFAULT_ROOT = "runs"
 CONFIG_SECTIONS = ("run", "policy", "train", "pipeline", "norm_stats", "task", "dataset")
 
 
+SHORT_RUN_STEPS = 2000
+"""A policy trained for fewer steps than this is a smoke test of the pipeline, not one that does its task:
+``train``, ``rollout`` and ``openloop`` say so at the end (``short_run_note``), and ``python -m foarjax.train``
+keeps only the newest checkpoint of such a run."""
+SHORT_RUN_DOCS = ("docs/guides/gpu_training.md", "docs/reference/state_observations.md")
+
+
+def short_run_note(steps: int, result: str) -> str | None:
+    """Two lines for the end of a command's output when its policy trained for fewer than ``SHORT_RUN_STEPS``
+    steps, None otherwise: ``result`` (e.g. "a score near 0") is what such a run gives, and what a real run takes."""
+    if steps >= SHORT_RUN_STEPS:
+        return None
+    gpu, state = SHORT_RUN_DOCS
+    return (f"note: {steps} training steps are a smoke test of the pipeline, not a trained policy: {result} is what "
+            "such a run gives.\n"
+            f"A policy that does the task trains for thousands of steps: on a GPU ({gpu}), or on a CPU in the state "
+            f"mode of the force study (--preset state, 6 000 steps; {state}).")
+
+
 class RunPaths(NamedTuple):
     """Paths inside one run folder."""
 
@@ -213,6 +232,77 @@ def run_folder_of(ckpt: str) -> str:
     return os.path.abspath(ckpt)
 
 
+def _leaf_shapes(tree) -> dict[str, tuple[int, ...]]:
+    """{path: shape} of a pytree's arrays, the paths spelled as a checkpoint's array keys (``a/b/0/w``)."""
+    import jax
+
+    def name(entry):
+        return str(next(getattr(entry, a) for a in ("key", "idx", "name") if hasattr(entry, a)))
+
+    return {"/".join(name(e) for e in path): tuple(leaf.shape)
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def _as_policy(policy_cfg, name: str):
+    """``policy_cfg``'s sizes under policy ``name``: the fields in which the two policies' defaults differ
+    (the name and what it implies) take ``name``'s."""
+    import dataclasses
+
+    own, other = type(policy_cfg)(name=policy_cfg.name), type(policy_cfg)(name=name)
+    return dataclasses.replace(policy_cfg, **{f.name: getattr(other, f.name) for f in dataclasses.fields(own)
+                                              if getattr(own, f.name) != getattr(other, f.name)})
+
+
+def _init_shapes(make_cfg) -> dict[str, tuple[int, ...]] | None:
+    """The parameter shapes that the config ``make_cfg()`` initializes (abstractly), or None if that
+    config does not build."""
+    import jax
+
+    from foarjax import policy as policy_lib
+
+    try:
+        cfg = make_cfg()
+        params, _ = jax.eval_shape(lambda key: policy_lib.get(cfg.name).init(key, cfg), jax.random.PRNGKey(0))
+    except (ValueError, TypeError, KeyError):
+        return None
+    return _leaf_shapes(params)
+
+
+def weights_owner(saved: dict[str, tuple[int, ...]], policy_cfg) -> str | None:
+    """Which policy the saved parameter shapes belong to: ``'foar'`` when another policy at ``policy_cfg``'s
+    sizes has exactly these arrays, ``'foar' of preset 'small'`` when a preset of the config's own policy
+    has them, None when neither does."""
+    import dataclasses
+
+    from foarjax import policy as policy_lib
+
+    for name in policy_lib.POLICY_NAMES:
+        if name != policy_cfg.name and _init_shapes(lambda: _as_policy(policy_cfg, name)) == saved:
+            return repr(name)
+    for preset in policy_lib.PRESETS:
+        if _init_shapes(lambda: dataclasses.replace(policy_lib.policy_preset(preset, policy_cfg.name),
+                                                    state_dim=policy_cfg.state_dim)) == saved:
+            return f"{policy_cfg.name!r} of preset {preset!r}"
+    return None
+
+
+def check_weights_match_config(ckpt_dir: str, policy_cfg, params_like) -> None:
+    """Raise ValueError in one line when the checkpoint's weights are not those of the policy its
+    config.json describes (e.g. FoAR's arrays under a RISE config): "config says X, weights are Y"."""
+    from foarjax.runs.checkpoint import saved_shapes
+
+    saved, wanted = saved_shapes(ckpt_dir, "params"), _leaf_shapes(params_like)
+    if saved == wanted:
+        return
+    owner = weights_owner(saved, policy_cfg)
+    if owner is None:
+        differ = sorted(set(saved) ^ set(wanted)) or sorted(k for k in saved if saved[k] != wanted[k])
+        owner = f"of a network it does not describe (first differences: {differ[:3]})"
+    raise ValueError(f"checkpoint {ckpt_dir}: config says {policy_cfg.name!r}, weights are {owner}; its "
+                     f"{CONFIG_FILE} and arrays come from different runs: load the run folder the weights were "
+                     f"trained in (its {CONFIG_FILE} matches them)")
+
+
 def load_trained_policy(path: str, *, expected_policy: str | None = None) -> TrainedPolicy:
     """Load the newest checkpoint of a run folder (or a given ``ckpt_<step>`` folder) for inference.
 
@@ -253,6 +343,7 @@ def load_trained_policy(path: str, *, expected_policy: str | None = None) -> Tra
 
     params_like, state_like = jax.eval_shape(lambda key: policy.init(key, policy_cfg), jax.random.PRNGKey(0))
     try:
+        check_weights_match_config(ckpt_dir, policy_cfg, params_like)
         ckpt = load_checkpoint(ckpt_dir, like={"params": params_like, "state": state_like})
     except CheckpointError as err:
         raise ValueError(f"cannot load the trained policy from {ckpt_dir}: {err}") from None

@@ -241,13 +241,8 @@ def _check_like(saved: Any, like: Any, path: str) -> None:
                                   f"`like` wants {jnp.shape(w)}")
 
 
-def load_checkpoint(directory: str, *, like: dict | None = None, step: int | None = None) -> Checkpoint:
-    """Load the newest (or the given ``step``) checkpoint of a run folder, or one ``ckpt_<step>`` folder.
-
-    ``like``: optional dict with any of the keys params/state/opt_state/rng/extra whose pytrees (e.g. from
-    ``jax.eval_shape`` of the init) the loaded ones must match in structure and shapes.
-    """
-    path = _resolve(directory, step)
+def _read_meta(path: str) -> tuple[dict, dict]:
+    """tree.json and config.json of one ``ckpt_<step>`` folder, checked for presence and format version."""
     try:
         with open(os.path.join(path, "tree.json")) as f:
             meta = json.load(f)
@@ -261,6 +256,38 @@ def load_checkpoint(directory: str, *, like: dict | None = None, step: int | Non
     if version != FORMAT_VERSION:
         raise CheckpointError(f"checkpoint: {path} has format version {version!r}; this foarjax reads "
                               f"version {FORMAT_VERSION}")
+    return meta, config
+
+
+def saved_shapes(directory: str, name: str = "params", *, step: int | None = None) -> dict[str, tuple[int, ...]]:
+    """{path: shape} of every array under ``name`` (params, state, opt_state, rng or extra) of a checkpoint,
+    read from its tree.json alone (no array is loaded). Paths are the arrays files' keys without the
+    leading ``name/``, e.g. ``point_encoder/conv1/w``."""
+    meta, _ = _read_meta(_resolve(directory, step))
+    if name not in meta["structure"]:
+        raise CheckpointError(f"checkpoint: no {name!r} in {directory}; known: {sorted(meta['structure'])}")
+    shapes = {}
+
+    def walk(desc):
+        if desc["kind"] == "array":
+            shapes[desc["key"][len(name) + 1:]] = tuple(desc["shape"])
+        elif desc["kind"] != "none":
+            items = desc["items"]
+            for child in (items.values() if isinstance(items, dict) else items):
+                walk(child)
+
+    walk(meta["structure"][name])
+    return shapes
+
+
+def load_checkpoint(directory: str, *, like: dict | None = None, step: int | None = None) -> Checkpoint:
+    """Load the newest (or the given ``step``) checkpoint of a run folder, or one ``ckpt_<step>`` folder.
+
+    ``like``: optional dict with any of the keys params/state/opt_state/rng/extra whose pytrees (e.g. from
+    ``jax.eval_shape`` of the init) the loaded ones must match in structure and shapes.
+    """
+    path = _resolve(directory, step)
+    meta, config = _read_meta(path)
     # checkpoints written before sharding name one file by its checksum alone
     files = meta.get("arrays_files") or [{"file": "arrays.npz", "sha256": meta.get("arrays_sha256")}]
     arrays = {}

@@ -102,30 +102,3 @@ def low_pass_ft(cfg: FTSensorConfig, readings: jnp.ndarray, previous: jnp.ndarra
 
     last, filtered = jax.lax.scan(step, previous.astype(readings.dtype), readings)
     return filtered, last
-
-
-def ft_sensor_slices(mj_model, force_sensor: str, torque_sensor: str) -> tuple[int, int]:
-    """Start addresses into ``sensordata`` of the named 3-axis ``force`` and ``torque`` sensors.
-
-    Raw reading of one state: ``concat(d.sensordata[f:f+3], d.sensordata[t:t+3])``.
-    """
-    import mujoco
-
-    addresses = []
-    for name, kind in ((force_sensor, mujoco.mjtSensor.mjSENS_FORCE),
-                       (torque_sensor, mujoco.mjtSensor.mjSENS_TORQUE)):
-        sensor_id = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SENSOR, name)
-        if sensor_id < 0:
-            known = [mj_model.sensor(i).name for i in range(mj_model.nsensor)]
-            raise ValueError(f"no sensor named {name!r}; known sensors: {known}")
-        if int(mj_model.sensor_type[sensor_id]) != int(kind):
-            raise ValueError(f"sensor {name!r} is not a {kind.name} sensor")
-        addresses.append(int(mj_model.sensor_adr[sensor_id]))
-    return addresses[0], addresses[1]
-
-
-def raw_force_torque(sensordata: jnp.ndarray, force_adr: int, torque_adr: int) -> jnp.ndarray:
-    """(..., nsensordata) -> (..., 6) raw (force, torque) in the sensor site frame."""
-    return jnp.concatenate([sensordata[..., force_adr:force_adr + 3],
-                            sensordata[..., torque_adr:torque_adr + 3]], axis=-1)
-

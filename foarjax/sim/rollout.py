@@ -20,18 +20,11 @@ import numpy as np
 from foarjax.common.checks import check_array
 from foarjax.common.chunked_loop import ChunkedLoop
 from foarjax.common.camera import camera_intrinsics, camera_to_world
-from foarjax.common.geometry import world_target_to_camera
+from foarjax.common.geometry import quat_mul, world_target_to_camera
 from foarjax.sim.experts import get_expert
 from foarjax.sim.scene import CONTROL_DT, FT_PER_CONTROL
 
 TCP_QUAT_IN_GRIPPER = jnp.array([0.0, 1.0, 0.0, 0.0])  # robot.TCP_IN_GRIPPER as a quaternion
-
-
-def _quat_mul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return jnp.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
 
 
 def _expert_config(expert, task_name: str, overrides: dict | None):
@@ -64,7 +57,7 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
         state, es = carry
         action, es, phase = expert.expert_action(task, es, state, expert_cfg)
         pos, rot = state.data.site_xpos[task.robot.tcp_site], state.data.xquat[task.robot.gripper_body]
-        obs = {"ee_pos": pos, "ee_quat": _quat_mul(rot, TCP_QUAT_IN_GRIPPER),
+        obs = {"ee_pos": pos, "ee_quat": quat_mul(rot, TCP_QUAT_IN_GRIPPER),
                "gripper_width": state.data.qpos[task.robot.qpos_adr[6]] + state.data.qpos[task.robot.qpos_adr[7]],
                "state": task.observe_state(state)}
         if render:
@@ -114,7 +107,7 @@ def collect_expert_episodes(task, keys, *, render: bool = True, expert_overrides
     keys: (E, 2) uint32 PRNG keys (``jax.random.PRNGKey(seed)`` each). seeds: optional (E,) ints stored
     as ``seed`` (int64); default -1. steps: T_max (default the task's ``episode_steps``). collector: a
     ``make_collector`` result to reuse (then render/expert_overrides/steps are its own).
-    Returns the docs/interfaces.md episode fields stacked (E, T_max, ...) and (E, 10·T_max, ...), plus
+    Returns the docs/reference/dataset.md episode fields stacked (E, T_max, ...) and (E, 10·T_max, ...), plus
     ``length``, ``seed``, ``score``, ``success``, ``intrinsics``, ``cam_to_world`` and the final task
     metrics as ``metric_<name>``.
     """

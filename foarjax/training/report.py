@@ -1,5 +1,6 @@
 """What a training run reports: metric lines and the loss plot, warnings about the first batch and the
-learning-rate schedule, and the end-of-run summary table (used by ``foarjax.training.loop``)."""
+learning-rate schedule, the tally of sparse-encoder overflows over all steps, and the end-of-run summary
+table (used by ``foarjax.training.loop``)."""
 
 from __future__ import annotations
 
@@ -62,6 +63,43 @@ def check_sparse_capacity(policy_cfg: PolicyConfig, batch: dict, log=print) -> l
     return lines
 
 
+_TALLY_LEVELS = 16  # bits of ``sparse_overflow_levels`` a tally keeps (an encoder has len(planes) + 2 levels)
+
+
+@jax.jit
+def _add_overflow(tally: jax.Array, bits: jax.Array) -> jax.Array:
+    bits = bits.astype(jnp.int32)
+    per_level = (bits >> jnp.arange(_TALLY_LEVELS, dtype=jnp.int32)) & 1
+    return tally + jnp.concatenate([jnp.ones((1,), jnp.int32), (bits > 0)[None].astype(jnp.int32), per_level])
+
+
+def tally_sparse_overflow(tally, metrics: dict):
+    """Add one step's ``sparse_overflow_levels`` (``foarjax.training.step.sparse_overflow_metrics``) to a
+    tally kept on the device: (2 + 16,) int32 [steps tallied, steps with an overflow, steps per level...];
+    start from None. One small asynchronous dispatch per step, no host round trip; metrics without the
+    key (a policy that reads no cloud) leave the tally as it is."""
+    if "sparse_overflow_levels" not in metrics:
+        return tally
+    if tally is None:
+        tally = jnp.zeros((2 + _TALLY_LEVELS,), jnp.int32)
+    return _add_overflow(tally, metrics["sparse_overflow_levels"])
+
+
+def sparse_overflow_summary(policy_cfg: PolicyConfig, tally) -> str | None:
+    """The end-of-training line of a ``tally_sparse_overflow`` tally: in how many of the steps some cloud
+    overflowed the sparse encoder's capacity, and at which levels; None when none did (or no tally)."""
+    if tally is None:
+        return None
+    counts = np.asarray(jax.device_get(tally))
+    if counts[1] == 0:
+        return None
+    strides = policy_cfg.point_encoder.strides
+    levels = ", ".join(f"stride {s} in {int(counts[2 + i])}" for i, s in enumerate(strides) if counts[2 + i])
+    return (f"sparse encoder capacity overflow in {int(counts[1])} of {int(counts[0])} steps ({levels}): "
+            "those batches' clouds were thinned to fit; crop the cloud tighter (pipeline.crop_min/crop_max) or "
+            "raise policy.point_encoder.capacity")
+
+
 def check_empty_clouds(policy_cfg: PolicyConfig, batch: dict, log=print) -> list[str]:
     """One warning line if some of the batch's clouds have no point left after cropping (the policy then sees
     only padding; usually the workspace box does not match the camera or the scene), else []."""
@@ -117,6 +155,8 @@ def summary_table(summary: dict) -> str:
             text += (f"; at step {refit['at_step']} refitted to {refit['steps']} steps at "
                      f"{refit['steps_per_s']:.1f} steps/s (the loop's own)")
         rows.insert(2, ("fitted schedule", text))
+    if summary.get("sparse_overflow"):
+        rows.append(("sparse overflow", summary["sparse_overflow"]))
     if summary.get("steady_samples_per_s"):
         rows.insert(4, ("steady samples/s", f"{summary['steady_samples_per_s']:.1f} (after the first step)"))
     width = max(len(k) for k, _ in rows)

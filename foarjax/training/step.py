@@ -16,8 +16,9 @@ from typing import Any, Callable, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
+from foarjax.nn.sparse import overflowing_levels
 from foarjax.training import optim
-from foarjax.policy import Policy, PolicyConfig
+from foarjax.policy import Policy, PolicyConfig, required_obs_keys
 from foarjax.policy.core import on_host
 
 
@@ -82,14 +83,16 @@ def make_train_step(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainCo
     """-> ``train_step(state, batch) -> (state, metrics)``; pure, to be wrapped in ``jax.jit``.
 
     metrics: the policy's (loss, action_loss, bce, contact_prob_mean) plus lr and grad_norm (before
-    clipping), float32 scalars. ``train_step(state, batch, schedule)`` with ``schedule`` an int32 (2,)
-    array [warm-up steps, total steps] (``schedule_array``) takes the schedule's length as data instead
-    of ``train_cfg``'s constants, so it can change without a recompilation (``foarjax.training.fit``).
+    clipping), float32 scalars, and for a policy that reads a point cloud ``sparse_overflow_metrics``.
+    ``train_step(state, batch, schedule)`` with ``schedule`` an int32 (2,) array [warm-up steps, total
+    steps] (``schedule_array``) takes the schedule's length as data instead of ``train_cfg``'s constants,
+    so it can change without a recompilation (``foarjax.training.fit``).
     """
     def loss_fn(params, model_state, batch, key):
         return policy.loss(params, model_state, policy_cfg, batch, key, train=True)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    reads_cloud = "cloud_xyz" in required_obs_keys(policy_cfg)
 
     def train_step(state: TrainState, batch: dict, schedule: jax.Array | None = None) -> tuple[TrainState, dict]:
         rng, key = jax.random.split(state.rng)
@@ -113,9 +116,23 @@ def make_train_step(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainCo
             ema_params = ema.params
         new_state = TrainState(params=params, model_state=model_state, opt_state=opt_state, ema_params=ema_params,
                                step=state.step + 1, rng=rng)
-        return new_state, {**metrics, "lr": lr, "grad_norm": grad_norm}
+        overflow = sparse_overflow_metrics(policy_cfg, batch) if reads_cloud else {}
+        return new_state, {**metrics, "lr": lr, "grad_norm": grad_norm, **overflow}
 
     return train_step
+
+
+def sparse_overflow_metrics(policy_cfg: PolicyConfig, batch: dict) -> dict:
+    """Whether this batch's clouds overflowed the sparse encoder's static capacities (the overflowing level
+    is thinned: the encoder sees a sparser scene than it was sized for). float32 scalars, computed on the
+    device (no host round trip): sparse_overflow, the number of levels thinned (0: everything fit);
+    sparse_overflow_levels, their bitmask (bit i: the level of stride ``point_encoder.strides[i]``,
+    ``foarjax.nn.sparse.overflow_strides`` decodes it)."""
+    with jax.named_scope("sparse_overflow"):
+        bits = overflowing_levels(policy_cfg.point_encoder, batch["cloud_xyz"].astype(jnp.float32),
+                                  batch["cloud_mask"])
+    return {"sparse_overflow": jax.lax.population_count(bits).astype(jnp.float32),
+            "sparse_overflow_levels": bits.astype(jnp.float32)}
 
 
 def schedule_array(train_cfg: TrainConfig) -> jax.Array:

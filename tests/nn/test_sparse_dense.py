@@ -16,8 +16,8 @@ from jax import lax
 import nn_numpy_reference as ref
 
 from foarjax.nn.sparse import kernel_map
-from foarjax.nn.sparse import (init_sparse_encoder, neighbour_map, exact_site_map, sparse_conv, sparse_encoder,
-                               sparse_encoder_preset, sparse_hierarchy, sum_pool, voxelize)
+from foarjax.nn.sparse import (SparseEncoderConfig, init_sparse_encoder, neighbour_map, exact_site_map, sparse_conv,
+                               sparse_encoder, sparse_encoder_preset, sparse_hierarchy, sum_pool, voxelize)
 
 VOXEL = 0.01
 GRID_ORIGIN = -32  # voxels; the test clouds stay inside [-32, 32) so a 64^3 grid holds them
@@ -150,10 +150,9 @@ def test_neighbour_map_same_for_every_search_method(cloud_and_hierarchy, method,
     """Each search method gives the map a dictionary of the active coordinates gives."""
     _, hier, _ = cloud_and_hierarchy
     sites, stride = hier.levels[1], 2
-    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", method)
     monkeypatch.delenv(kernel_map.SEARCH_METHOD_ENV, raising=False)
-    assert kernel_map.search_method() == (method or "scan")  # the CPU's choice
-    got = np.asarray(jax.jit(lambda s: neighbour_map(s, s, 3, stride))(sites))
+    assert kernel_map.search_method(method) == (method or "scan")  # the CPU's choice
+    got = np.asarray(jax.jit(lambda s: neighbour_map(s, s, 3, stride, method=method))(sites))
     offsets = kernel_map.kernel_offsets(3) * stride
     num_in = sites.keys.shape[1]
     for b in range(2):
@@ -182,25 +181,42 @@ def test_count_below_equals_numpy_searchsorted_left(n):
     assert got.dtype == np.int32
 
 
-def test_unknown_search_method_is_named(monkeypatch):
-    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", "binary")
-    with pytest.raises(ValueError, match="unknown kernel-map search method 'binary' .from kernel_map.SEARCH_METHOD"):
-        kernel_map.search_method()
+def test_unknown_search_method_is_named():
+    with pytest.raises(ValueError, match="unknown kernel-map search method 'binary' .from the config's"):
+        kernel_map.search_method("binary")
+    with pytest.raises(ValueError, match="unknown kernel-map search method 'binary'"):
+        SparseEncoderConfig(kernel_map_search="binary")
 
 
-def test_search_method_from_environment(monkeypatch):
-    """The environment variable picks the method when the module attribute is unset; the attribute wins."""
-    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", None)
+def test_search_method_from_config_then_environment(monkeypatch):
+    """The config's method wins; the environment variable picks it when the config leaves it None."""
+    assert not hasattr(kernel_map, "SEARCH_METHOD")  # no module global for a trace to read
     monkeypatch.setenv(kernel_map.SEARCH_METHOD_ENV, "bisect_flat")
-    assert kernel_map.search_method() == "bisect_flat"
-    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", "sort")
-    assert kernel_map.search_method() == "sort"
-    monkeypatch.setattr(kernel_map, "SEARCH_METHOD", None)
+    assert kernel_map.search_method(None) == "bisect_flat"
+    assert kernel_map.search_method("sort") == "sort"
     monkeypatch.setenv(kernel_map.SEARCH_METHOD_ENV, "")
     assert kernel_map.search_method() == "scan"  # empty: the backend's choice (CPU)
     monkeypatch.setenv(kernel_map.SEARCH_METHOD_ENV, "bsearch")
     with pytest.raises(ValueError, match=f"'bsearch' .from {kernel_map.SEARCH_METHOD_ENV}"):
         kernel_map.search_method()
+
+
+def test_encoder_config_chooses_the_search_method(cloud_and_hierarchy, monkeypatch):
+    """``kernel_map_search`` reaches every kernel map of the hierarchy: "scan" searches in loops (a
+    ``scan`` or ``while`` primitive), the unrolled "bisect_flat" in none; both give the same maps."""
+    monkeypatch.delenv(kernel_map.SEARCH_METHOD_ENV, raising=False)
+    cfg, hier, _ = cloud_and_hierarchy
+    voxels, num_voxels = hier.levels[0], hier.num_sites[0]  # the stride-1 level is the voxelization's
+    hierarchies, loops = {}, {}
+    for method in ("scan", "bisect_flat"):
+        method_cfg = dataclasses.replace(cfg, kernel_map_search=method)
+        jaxpr = jax.make_jaxpr(lambda v, n: sparse_hierarchy(method_cfg, v, n))(voxels, num_voxels)
+        loops[method] = str(jaxpr).count("while[") + str(jaxpr).count("scan[")
+        hierarchies[method] = jax.jit(lambda v, n: sparse_hierarchy(method_cfg, v, n))(voxels, num_voxels)
+    assert loops["bisect_flat"] == 0 < loops["scan"]
+    for scan_map, bisect_map in zip(jax.tree_util.tree_leaves(hierarchies["scan"]),
+                                    jax.tree_util.tree_leaves(hierarchies["bisect_flat"])):
+        np.testing.assert_array_equal(np.asarray(scan_map), np.asarray(bisect_map))
 
 
 @pytest.mark.parametrize("level", [1, 3])

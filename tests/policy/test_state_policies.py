@@ -58,7 +58,7 @@ def test_state_mode_structure_and_shapes(name):
     encoder = params["state_encoder"]
     assert encoder["linear0"]["w"].shape == (STATE_DIM, cfg.state_encoder_widths[0])
     last = f"linear{len(cfg.state_encoder_widths)}"
-    assert encoder[last]["w"].shape[1] == (512 if name == "dp" else cfg.transformer.d_model)
+    assert encoder[last]["w"].shape[1] == (cfg.image_encoder.feature_dim if name == "dp" else cfg.transformer.d_model)
     if name in ("foar", "foar_mlp"):  # the predictor reads the state through its own MLP, not an image
         assert params["contact_predictor"]["state_encoder"]["linear0"]["w"].shape == (STATE_DIM,
                                                                                       cfg.state_encoder_widths[0])

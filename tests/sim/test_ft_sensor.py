@@ -65,14 +65,20 @@ PRESS_SCENE = """<mujoco>
 </mujoco>"""
 
 
+def raw_force_torque(m, sensordata):
+    """(..., 6) raw (force, torque) of the scene's ``ft_force`` and ``ft_torque`` sensors, sensor frame."""
+    f_adr, t_adr = (int(m.sensor(name).adr[0]) for name in ("ft_force", "ft_torque"))
+    return np.concatenate([np.asarray(sensordata)[..., f_adr:f_adr + 3], np.asarray(sensordata)[..., t_adr:t_adr + 3]],
+                          axis=-1)
+
+
 def raw_c_and_mjx(m, d):
     """Raw (force, torque) of the same state by MuJoCo C (float64) and by MJX."""
     mujoco.mj_forward(m, d)
-    f_adr, t_adr = fts.ft_sensor_slices(m, "ft_force", "ft_torque")
-    c = fts.raw_force_torque(np.asarray(d.sensordata), f_adr, t_adr)
+    c = raw_force_torque(m, d.sensordata)
     mx = mjx.put_model(m)
     dx = jax.jit(mjx.forward)(mx, mjx.put_data(m, d))
-    return np.asarray(c, np.float64), np.asarray(fts.raw_force_torque(dx.sensordata, f_adr, t_adr))
+    return np.asarray(c, np.float64), raw_force_torque(m, dx.sensordata)
 
 
 def test_static_reading_is_the_hand_derived_load_in_c_and_mjx():
@@ -174,15 +180,6 @@ def test_frame_changes_against_numpy():
     in_cam = np.asarray(geometry.ft_sensor_to_camera(jnp.asarray(ft), jnp.asarray(quat), jnp.asarray(cam)))
     np.testing.assert_allclose(in_cam[:, :3], want[:, :3] @ cam[:3, :3], atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(in_cam[:, 3:], axis=1), np.linalg.norm(ft[:, 3:], axis=1), rtol=1e-5)
-
-
-def test_sensor_slices_errors():
-    m = mujoco.MjModel.from_xml_string(PRESS_SCENE)
-    assert fts.ft_sensor_slices(m, "ft_force", "ft_torque") == (0, 3)
-    with pytest.raises(ValueError, match="no sensor named 'nope'"):
-        fts.ft_sensor_slices(m, "nope", "ft_torque")
-    with pytest.raises(ValueError, match="not a mjSENS_FORCE"):
-        fts.ft_sensor_slices(m, "ft_torque", "ft_torque")
 
 
 def test_robot_flange_reading_at_rest_is_the_gripper_load():

@@ -142,3 +142,18 @@ def test_new_ink_while_carrying_the_eraser_away_sends_the_expert_back(carrying_a
     assert int(back["subphase"]) == (expert.DESCEND_BOARD if sub == expert.LIFT_BOARD else expert.LIFT)
     assert float(back["path_s"]) == pytest.approx(0.3)  # it goes on from where it left off
     assert bool(back["pass_erased"]) and not bool(back["rewritten"])
+
+
+def test_disturbance_names_have_one_source():
+    """``wipe.DISTURBANCES`` is the config's choice list; aliases resolve and unknown names are refused."""
+    import typing
+
+    from foarjax.sim.tasks import wipe
+
+    hints = typing.get_type_hints(wipe.WipeConfig)
+    assert typing.get_args(hints["disturbance"]) == wipe.DISTURBANCES
+    assert wipe.disturbance_name("both") == "rewrite+move" == wipe.disturbance_name("rewrite+move")
+    with pytest.raises(ValueError, match="unknown disturbance 'wind'; choose one of none, rewrite, move"):
+        wipe.disturbance_name("wind")
+    with pytest.raises(ValueError, match="WipeConfig.disturbance: unknown 'wind'"):
+        sim.make("wipe_general", disturbance="wind")

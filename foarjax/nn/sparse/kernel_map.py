@@ -21,7 +21,8 @@ import numpy as np
 
 from foarjax.nn.sparse.sites import SENTINEL_KEY, SparseSites, encode_keys
 
-# How the kernel maps search the sorted keys (None: by backend, see ``search_method``).
+# How the kernel maps search the sorted keys: ``SparseEncoderConfig.kernel_map_search`` (None: by backend,
+# see ``search_method``).
 # - "scan" (jnp.searchsorted under vmap): one while loop of log2(M_in) probes. Fastest on a CPU (FoAR
 #   ``small`` encoder fwd+bwd, batch 64, 12 288 points, 2-core CPU: 4.8 s, against 5.8 s for
 #   "bisect_flat" and 8.8 s for "scan_unrolled"). On a GPU every iteration is its own kernel launch
@@ -35,19 +36,18 @@ from foarjax.nn.sparse.sites import SENTINEL_KEY, SparseSites, encode_keys
 #   FoAR ``small`` train step at batch 64 on one NVIDIA H100 took 24.1 ms with it against 26.8 ms with
 #   "scan", but compiled in 88.6 s against 44.8 s (docs/performance.md). Short runs may prefer "scan".
 SEARCH_METHODS = ("bisect_flat", "scan", "scan_unrolled", "sort", "compare_all")
-SEARCH_METHOD: str | None = None
-SEARCH_METHOD_ENV = "FOARJAX_KERNEL_MAP_SEARCH"  # environment override, read when SEARCH_METHOD is None
+SEARCH_METHOD_ENV = "FOARJAX_KERNEL_MAP_SEARCH"  # the process's default when the config leaves it None
 
 
-def search_method() -> str:
-    """The kernel maps' search method: ``SEARCH_METHOD``, else the environment variable
-    ``FOARJAX_KERNEL_MAP_SEARCH``, else by backend ("scan" on CPU, "bisect_flat" elsewhere). Read at trace
-    time, so it must be set before the first call is compiled."""
-    method = SEARCH_METHOD if SEARCH_METHOD is not None else os.environ.get(SEARCH_METHOD_ENV) or None
+def search_method(method: str | None = None) -> str:
+    """The kernel maps' search method: ``method`` (a config's ``kernel_map_search``), else the environment
+    variable ``FOARJAX_KERNEL_MAP_SEARCH``, else by backend ("scan" on CPU, "bisect_flat" elsewhere).
+    Resolved when a function is traced: the method is part of the config a jitted function is keyed on."""
+    source = "the config's kernel_map_search" if method is not None else SEARCH_METHOD_ENV
+    method = method if method is not None else os.environ.get(SEARCH_METHOD_ENV) or None
     if method is None:
         return "scan" if jax.default_backend() == "cpu" else "bisect_flat"
     if method not in SEARCH_METHODS:
-        source = "kernel_map.SEARCH_METHOD" if SEARCH_METHOD is not None else SEARCH_METHOD_ENV
         raise ValueError(f"unknown kernel-map search method {method!r} (from {source}); expected one of {SEARCH_METHODS}")
     return method
 
@@ -77,9 +77,9 @@ def count_below(keys: jax.Array, queries: jax.Array) -> jax.Array:
     return count
 
 
-def _first_not_below(keys: jax.Array, queries: jax.Array) -> jax.Array:
-    """(B, N), (B, Q) -> (B, Q) int32 leftmost insertion row of each query, by ``search_method()``."""
-    method = search_method()
+def _first_not_below(keys: jax.Array, queries: jax.Array, method: str | None) -> jax.Array:
+    """(B, N), (B, Q) -> (B, Q) int32 leftmost insertion row of each query, by ``search_method(method)``."""
+    method = search_method(method)
     if method == "bisect_flat":
         return count_below(keys, queries)
     return jax.vmap(lambda k, q: jnp.searchsorted(k, q, method=method))(keys, queries).astype(jnp.int32)
@@ -94,15 +94,17 @@ def kernel_offsets(kernel_size: int) -> np.ndarray:
     return np.array(list(itertools.product(axis, axis, axis)), np.int32)
 
 
-def lookup_rows(input_sites: SparseSites, query_coords: jax.Array, query_valid: jax.Array) -> jax.Array:
+def lookup_rows(input_sites: SparseSites, query_coords: jax.Array, query_valid: jax.Array, *,
+                method: str | None = None) -> jax.Array:
     """Row of each query coordinate among the input sites, or ``M_in`` where it is not active.
 
-    query_coords: (B, Q..., 3) int32, query_valid: (B, Q...) bool -> (B, Q...) int32.
+    query_coords: (B, Q..., 3) int32, query_valid: (B, Q...) bool -> (B, Q...) int32. ``method``: the key
+    search (``SEARCH_METHODS``; None: ``search_method``'s default); every method gives the same rows.
     """
     num_in = input_sites.keys.shape[1]
     query_keys = encode_keys(query_coords, query_valid)
     flat = query_keys.reshape(query_keys.shape[0], -1)
-    rows = jnp.minimum(_first_not_below(input_sites.keys, flat), num_in - 1)
+    rows = jnp.minimum(_first_not_below(input_sites.keys, flat, method), num_in - 1)
     found = _take_per_row(input_sites.keys, rows) == flat
     # Invalid queries and padding rows both carry the sentinel key: they must not match each other.
     found = found & (flat != SENTINEL_KEY)
@@ -110,14 +112,14 @@ def lookup_rows(input_sites: SparseSites, query_coords: jax.Array, query_valid: 
 
 
 def neighbour_map(input_sites: SparseSites, output_sites: SparseSites, kernel_size: int,
-                  input_stride: int) -> jax.Array:
+                  input_stride: int, *, method: str | None = None) -> jax.Array:
     """(B, M_out, k**3) int32 rows of the input sites at ``u + offset * input_stride``."""
     offsets = jnp.asarray(kernel_offsets(kernel_size) * input_stride)
     query = output_sites.coords[:, :, None, :] + offsets
     query_valid = jnp.broadcast_to(output_sites.valid[:, :, None], query.shape[:-1])
-    return lookup_rows(input_sites, query, query_valid)
+    return lookup_rows(input_sites, query, query_valid, method=method)
 
 
-def exact_site_map(input_sites: SparseSites, output_sites: SparseSites) -> jax.Array:
+def exact_site_map(input_sites: SparseSites, output_sites: SparseSites, *, method: str | None = None) -> jax.Array:
     """(B, M_out, 1) int32 row of the input site exactly at each output coordinate (1x1 strided conv)."""
-    return neighbour_map(input_sites, output_sites, kernel_size=1, input_stride=1)
+    return neighbour_map(input_sites, output_sites, kernel_size=1, input_stride=1, method=method)

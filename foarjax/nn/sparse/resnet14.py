@@ -16,7 +16,7 @@ BatchNorm statistics use the valid sites of the whole batch only.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -26,14 +26,17 @@ from foarjax.common.checks import check_array
 from foarjax.common.config import lookup_preset
 from foarjax.nn.norm import batch_norm, init_batch_norm
 from foarjax.nn.sparse.conv import init_sparse_conv, linear_sites, sparse_conv, sum_pool
-from foarjax.nn.sparse.kernel_map import exact_site_map, neighbour_map
+from foarjax.nn.sparse.kernel_map import SEARCH_METHODS, exact_site_map, neighbour_map
 from foarjax.nn.sparse.sites import SparseSites, downsample_sites, kept_by_hash
 from foarjax.nn.sparse.voxelize import voxelize
 
 
 @dataclasses.dataclass(frozen=True)
 class SparseEncoderConfig:
-    """Static sizes of the sparse encoder. ``capacity`` has one entry per stride level (len(planes) + 2)."""
+    """Static sizes of the sparse encoder. ``capacity`` has one entry per stride level (len(planes) + 2).
+    ``kernel_map_search``: how the kernel maps search the sorted site keys (``kernel_map.SEARCH_METHODS``;
+    every method gives the same maps, they differ in speed and compile time; None: the backend's choice,
+    see ``kernel_map.search_method``)."""
 
     in_channels: int = 6
     out_channels: int = 512
@@ -44,6 +47,7 @@ class SparseEncoderConfig:
     coord_rounding: Literal["floor", "trunc"] = "floor"
     bn1_momentum: float = 0.02
     bn_momentum: float = 0.1
+    kernel_map_search: Optional[Literal["bisect_flat", "scan", "scan_unrolled", "sort", "compare_all"]] = None
 
     def __post_init__(self):
         if len(self.capacity) != len(self.planes) + 2:
@@ -53,6 +57,9 @@ class SparseEncoderConfig:
             raise ValueError("capacity, max_tokens and planes must be positive")
         if self.coord_rounding not in ("floor", "trunc"):
             raise ValueError(f"coord_rounding must be 'floor' or 'trunc', got {self.coord_rounding!r}")
+        if self.kernel_map_search is not None and self.kernel_map_search not in SEARCH_METHODS:
+            raise ValueError(f"unknown kernel-map search method {self.kernel_map_search!r}; expected one of "
+                             f"{SEARCH_METHODS} or None (the backend's choice)")
 
     @property
     def strides(self) -> tuple[int, ...]:
@@ -118,7 +125,7 @@ def _level_capacities(cfg: SparseEncoderConfig, num_points: int) -> list[int]:
 def sparse_hierarchy(cfg: SparseEncoderConfig, voxels: SparseSites, num_voxels: jax.Array) -> SparseHierarchy:
     """All site levels and kernel maps above the stride-1 voxels (jittable)."""
     capacities = _level_capacities(cfg, voxels.keys.shape[1])
-    strides = cfg.strides
+    strides, method = cfg.strides, cfg.kernel_map_search
     levels, num_sites = [voxels], [num_voxels]
     for stride, cap in zip(strides[1:], capacities[1:]):
         sites, count = downsample_sites(levels[-1], stride, cap)
@@ -127,13 +134,13 @@ def sparse_hierarchy(cfg: SparseEncoderConfig, voxels: SparseSites, num_voxels: 
     strided, exact, subm = [], [], []
     for i in range(1, len(strides) - 1):
         source, target = levels[i], levels[i + 1]
-        strided.append(neighbour_map(source, target, 3, strides[i]))
-        exact.append(exact_site_map(source, target))
-        subm.append(neighbour_map(target, target, 3, strides[i + 1]))
+        strided.append(neighbour_map(source, target, 3, strides[i], method=method))
+        exact.append(exact_site_map(source, target, method=method))
+        subm.append(neighbour_map(target, target, 3, strides[i + 1], method=method))
     return SparseHierarchy(
         levels=tuple(levels), num_sites=tuple(num_sites),
-        stem_map=neighbour_map(levels[0], levels[0], 3, 1),
-        pool_map=neighbour_map(levels[0], levels[1], 2, 1),
+        stem_map=neighbour_map(levels[0], levels[0], 3, 1, method=method),
+        pool_map=neighbour_map(levels[0], levels[1], 2, 1, method=method),
         strided_maps=tuple(strided), exact_maps=tuple(exact), subm_maps=tuple(subm))
 
 
@@ -264,3 +271,21 @@ def capacity_overflows(counts: dict) -> list[str]:
         if most > capacity:
             lines.append(f"stride {stride}: up to {most} sites, capacity {capacity}")
     return lines
+
+
+def overflowing_levels(cfg: SparseEncoderConfig, xyz: jax.Array, mask: jax.Array) -> jax.Array:
+    """() int32 bitmask of the levels at which some cloud of the batch had more sites than the capacity
+    (and so was thinned): bit i for the level of stride ``cfg.strides[i]``, 0 when every level fits. The
+    counts of ``sparse_site_counts`` (voxel keys and their sorts; the kernel maps are dead code under jit),
+    jittable, for a per-step training metric; ``overflow_strides`` decodes it."""
+    counts = sparse_site_counts(cfg, xyz, mask)
+    bits = jnp.zeros((), jnp.int32)
+    for i, stride in enumerate(cfg.strides):
+        over = jnp.max(counts[f"stride{stride}"]) > jnp.max(counts[f"capacity{stride}"])
+        bits = bits | (over.astype(jnp.int32) << i)
+    return bits
+
+
+def overflow_strides(cfg: SparseEncoderConfig, bits) -> list[int]:
+    """Host side: the strides whose bit is set in an ``overflowing_levels`` mask."""
+    return [stride for i, stride in enumerate(cfg.strides) if int(bits) >> i & 1]

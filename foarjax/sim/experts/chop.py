@@ -20,8 +20,10 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from foarjax.sim.experts.peel import (down_action, move_towards, nominal_tool_pose, sample_grasp,
-                                      sensed_force_world, tcp_for_tool_point, tool_yaw_in_gripper, yaw_matrix)
+from foarjax.common.geometry import move_towards
+from foarjax.common.sampling import uniform
+from foarjax.sim.experts.peel import (down_action, nominal_tool_pose, sample_grasp, sensed_force_world,
+                                      tcp_for_tool_point, tool_yaw_in_gripper, yaw_matrix)
 from foarjax.sim.scene import CONTROL_DT
 from foarjax.sim.tasks.chop import blade_edge_in_tool
 
@@ -60,10 +62,6 @@ def default_expert_config() -> ExpertConfig:
     return ExpertConfig()
 
 
-def _uniform(key, bounds, shape=()):
-    return jax.random.uniform(key, shape, minval=bounds[0], maxval=bounds[1])
-
-
 def init_expert(key, task, state, cfg: ExpertConfig) -> dict:
     """Per-episode expert state (a dict pytree) for ``state`` right after ``task.reset``."""
     c = task.cfg
@@ -84,8 +82,8 @@ def init_expert(key, task, state, cfg: ExpertConfig) -> dict:
         pos=state.prev_target[:3], yaw=jnp.zeros(()), width=state.prev_target[9],
         grasp_tcp=grasp_pos, grasp_yaw=rack_yaw + grasp["grasp_yaw_error"],
         tool_pos=tool_pos, tool_quat=tool_quat, tare=jnp.zeros(3), key=keys[3], cuts=cuts,
-        press_depth=_uniform(keys[4], cfg.press_depth), slice_speed=_uniform(keys[5], cfg.slice_speed),
-        transit_speed=_uniform(keys[6], cfg.transit_speed),
+        press_depth=uniform(keys[4], cfg.press_depth), slice_speed=uniform(keys[5], cfg.slice_speed),
+        transit_speed=uniform(keys[6], cfg.transit_speed),
     )
 
 

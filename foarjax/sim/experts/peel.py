@@ -22,8 +22,8 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from foarjax.common.geometry import matrix_to_rotation_6d, quat_to_matrix
-from foarjax.common.geometry import ft_sensor_to_world
+from foarjax.common.geometry import ft_sensor_to_world, matrix_to_rotation_6d, move_towards, quat_to_matrix
+from foarjax.common.sampling import uniform
 from foarjax.sim.ft_sensor import read_ft
 from foarjax.sim.robot import TCP_IN_GRIPPER
 from foarjax.sim.scene import CONTROL_DT
@@ -82,14 +82,6 @@ def down_action(pos: jnp.ndarray, yaw: jnp.ndarray, width: jnp.ndarray) -> jnp.n
     return jnp.concatenate([pos, matrix_to_rotation_6d(rot), width[None]])
 
 
-def move_towards(current: jnp.ndarray, goal: jnp.ndarray, max_step: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Step ``current`` towards ``goal`` by at most ``max_step`` (Euclidean); -> (new, reached)."""
-    delta = goal - current
-    dist = jnp.linalg.norm(delta)
-    reached = dist <= max_step
-    return jnp.where(reached, goal, current + delta * max_step / jnp.maximum(dist, 1e-9)), reached
-
-
 def sensed_force_world(task, state, key) -> jnp.ndarray:
     """(3,) mean force over the last control step's 10 noisy, biased F/T samples, world axes, N."""
     readings = read_ft(task.cfg.ft, state.ft_window, state.ft_bias, key)
@@ -103,13 +95,9 @@ def sample_grasp(key, cfg: ExpertConfig) -> dict:
     height = jnp.asarray(GRASP_HEIGHTS)[category] + jax.random.uniform(
         k_h, (), minval=-cfg.grasp_height_jitter, maxval=cfg.grasp_height_jitter)
     side = jnp.where(jax.random.bernoulli(k_side), 1.0, -1.0)
-    shift = jnp.where(category == 3, side * _uniform(k_shift, cfg.off_centre_shift), 0.0)
+    shift = jnp.where(category == 3, side * uniform(k_shift, cfg.off_centre_shift), 0.0)
     yaw_error = jnp.deg2rad(cfg.grasp_yaw_error_deg) * jax.random.uniform(k_yaw, (), minval=-1.0, maxval=1.0)
     return {"grasp_kind": category, "grasp_height": height, "grasp_shift": shift, "grasp_yaw_error": yaw_error}
-
-
-def _uniform(key, bounds):
-    return jax.random.uniform(key, (), minval=bounds[0], maxval=bounds[1])
 
 
 def nominal_tool_pose(task) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -147,8 +135,8 @@ def init_expert(key, task, state, cfg: ExpertConfig) -> dict:
         grasp_tcp=grasp_pos, grasp_yaw=grasp_yaw,
         tool_pos=tool_pos, tool_quat=tool_quat,
         tare=jnp.zeros(3), key=keys[2],
-        press_depth=_uniform(keys[3], cfg.press_depth), peel_speed=_uniform(keys[4], cfg.peel_speed),
-        transit_speed=_uniform(keys[5], cfg.transit_speed),
+        press_depth=uniform(keys[3], cfg.press_depth), peel_speed=uniform(keys[4], cfg.peel_speed),
+        transit_speed=uniform(keys[5], cfg.transit_speed),
         direction=jnp.where(jax.random.bernoulli(keys[6]), 1.0, -1.0), margins=margins,
     )
 

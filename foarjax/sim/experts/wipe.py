@@ -30,7 +30,9 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from foarjax.common.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix, rotation_6d_to_matrix
+from foarjax.common.geometry import (euler_to_matrix, matrix_to_rotation_6d, move_pose_towards, quat_to_matrix,
+                                     rotation_6d_to_matrix)
+from foarjax.common.sampling import uniform
 from foarjax.sim.robot import TCP_IN_GRIPPER
 from foarjax.sim.scene import CONTROL_DT
 
@@ -38,7 +40,6 @@ Vec2 = tuple[float, float]
 
 (ABOVE_TOOL, DESCEND_TOOL, CLOSE, LIFT, ABOVE_BOARD, HOVER, DESCEND_BOARD, WIPE, LIFT_BOARD, ABOVE_PLACE,
  DESCEND_PLACE, OPEN, RETREAT, DONE) = range(14)
-NUM_SUBPHASES = 14
 # interface phase ids: 0 approach/grasp, 1 contact work, 2 put down, 3 done
 PHASE_OF_SUBPHASE = jnp.array([0, 0, 0, 0, 0, 0, 1, 1, 2, 2, 2, 2, 2, 3], jnp.int32)
 
@@ -90,10 +91,6 @@ def default_expert_config() -> ExpertConfig:
     return ExpertConfig()
 
 
-def _uniform(key, bounds, shape=()):
-    return jax.random.uniform(key, shape, minval=bounds[0], maxval=bounds[1])
-
-
 def _wrap_half_turn(yaw):
     """Yaw -> (-pi/2, pi/2]: the eraser is symmetric under a half turn."""
     return yaw - jnp.pi * jnp.round(yaw / jnp.pi)
@@ -107,32 +104,6 @@ def _rotz(yaw):
     return euler_to_matrix(jnp.stack([jnp.zeros_like(yaw), jnp.zeros_like(yaw), yaw]))
 
 
-def _so3_log(rot):
-    cos = jnp.clip((jnp.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
-    angle = jnp.arccos(cos)
-    vee = jnp.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
-    scale = jnp.where(angle < 1e-6, 0.5, angle / (2.0 * jnp.sin(jnp.maximum(angle, 1e-6))))
-    return vee * scale
-
-
-def _so3_exp(w):
-    angle = jnp.linalg.norm(w)
-    axis = w / jnp.maximum(angle, 1e-9)
-    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
-
-
-def move_towards(pos, rot, goal_pos, goal_rot, max_step, max_turn):
-    """Step a pose towards a goal: position by at most ``max_step`` m, rotation by ``max_turn`` rad."""
-    delta = goal_pos - pos
-    dist = jnp.linalg.norm(delta)
-    pos = pos + delta * jnp.minimum(1.0, max_step / jnp.maximum(dist, 1e-9))
-    w = _so3_log(goal_rot @ rot.T)
-    angle = jnp.linalg.norm(w)
-    rot = _so3_exp(w * jnp.minimum(1.0, max_turn / jnp.maximum(angle, 1e-9))) @ rot
-    return pos, rot, dist, angle
-
-
 def init_expert(key, task, state, cfg: ExpertConfig = ExpertConfig()) -> dict:
     """Per-episode expert state: the grasp it will make, its speeds and path, and the tracked target."""
     c = task.cfg
@@ -142,7 +113,7 @@ def init_expert(key, task, state, cfg: ExpertConfig = ExpertConfig()) -> dict:
     height = heights[jnp.where(kind == 3, 1, kind)] + cfg.grasp_height_jitter * jax.random.uniform(
         keys[1], (), minval=-1.0, maxval=1.0)
     side = jnp.where(jax.random.bernoulli(keys[2]), 1.0, -1.0)
-    lateral = jnp.where(kind == 3, side * _uniform(keys[3], cfg.off_centre), 0.0)
+    lateral = jnp.where(kind == 3, side * uniform(keys[3], cfg.off_centre), 0.0)
     eraser_pos, eraser_rot = state.data.xpos[task.tool_body], state.data.xmat[task.tool_body]
     eraser_yaw = _wrap_half_turn(_yaw_of(eraser_rot))
     # fingers' centre on the handle, from the eraser's pose at reset (it rests until grasped)
@@ -156,11 +127,11 @@ def init_expert(key, task, state, cfg: ExpertConfig = ExpertConfig()) -> dict:
         "grasp_lateral": lateral,
         "grasp_yaw": eraser_yaw + jnp.deg2rad(cfg.yaw_jitter_deg) * jax.random.uniform(keys[4], (), minval=-1.0,
                                                                                           maxval=1.0),
-        "free_speed": _uniform(keys[5], cfg.free_speed), "approach_speed": _uniform(keys[6], cfg.approach_speed),
-        "wipe_speed": _uniform(keys[7], cfg.wipe_speed), "press": _uniform(keys[8], cfg.press_depth),
-        "row_spacing": _uniform(keys[9], cfg.row_spacing),
+        "free_speed": uniform(keys[5], cfg.free_speed), "approach_speed": uniform(keys[6], cfg.approach_speed),
+        "wipe_speed": uniform(keys[7], cfg.wipe_speed), "press": uniform(keys[8], cfg.press_depth),
+        "row_spacing": uniform(keys[9], cfg.row_spacing),
         "start_side": jnp.where(jax.random.bernoulli(keys[10]), 1.0, -1.0),
-        "close_wait": jnp.round(_uniform(keys[11], cfg.close_wait)).astype(jnp.int32),
+        "close_wait": jnp.round(uniform(keys[11], cfg.close_wait)).astype(jnp.int32),
         "place_pos": state.data.xpos[task.tool_body][:2] + cfg.place_jitter * jax.random.uniform(
             jax.random.fold_in(key, 1), (2,), minval=-1.0, maxval=1.0),
         "place_yaw": eraser_yaw,
@@ -322,7 +293,8 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
         es["close_wait"])
 
     pos, rot = target[:3], rotation_6d_to_matrix(target[3:9])
-    pos, rot, dist, angle = move_towards(pos, rot, goal_pos[sub], goal_rot[sub], speed[sub] * dt, cfg.turn_rate * dt)
+    pos, rot, dist, angle = move_pose_towards(pos, rot, goal_pos[sub], goal_rot[sub], speed[sub] * dt,
+                                              cfg.turn_rate * dt)
     reached = (dist < 1e-4) & (angle < 1e-3)
     waited = es["wait"] >= waits[sub]
 

@@ -25,7 +25,7 @@ import numpy as np
 from mujoco import mjx
 
 from foarjax.common.checks import check_array
-from foarjax.common.geometry import matrix_to_rotation_6d, quat_to_matrix
+from foarjax.common.geometry import matrix_to_rotation_6d, quat_conj, quat_mul, quat_to_matrix
 from foarjax.sim import robot as robot_lib
 from foarjax.sim.scene import FT_PER_CONTROL, FT_STRIDE, SUBSTEPS, SceneParts, assemble_scene
 
@@ -59,17 +59,6 @@ class State:
 
     def replace(self, **changes) -> "State":
         return dataclasses.replace(self, **changes)
-
-
-def _quat_mul(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
-    aw, ax, ay, az = a[0], a[1], a[2], a[3]
-    bw, bx, by, bz = b[0], b[1], b[2], b[3]
-    return jnp.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
-
-
-def _quat_conj(q: jnp.ndarray) -> jnp.ndarray:
-    return q * jnp.array([1.0, -1.0, -1.0, -1.0], q.dtype)
 
 
 def contact_normal_forces(data) -> jnp.ndarray:
@@ -269,7 +258,7 @@ class Task:
         gripper, tool = self.robot.gripper_body, self.tool_body
         rot_g = data.xmat[gripper]
         rel_pos = rot_g.T @ (data.xpos[tool] - data.xpos[gripper])
-        rel_quat = _quat_mul(_quat_conj(data.xquat[gripper]), data.xquat[tool])
+        rel_quat = quat_mul(quat_conj(data.xquat[gripper]), data.xquat[tool])
         active = (info["grasp_active"] | start) & ~release
         info = dict(info, grasp_active=active,
                     grasp_pos=jnp.where(start, rel_pos, info["grasp_pos"]),

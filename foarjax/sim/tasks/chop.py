@@ -26,7 +26,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from foarjax.common.geometry import matrix_to_rotation_6d
+from foarjax.common.geometry import matrix_to_rotation_6d, yaw_quat
+from foarjax.common.sampling import uniform
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig
@@ -151,14 +152,6 @@ class ChopConfig:
     cut_mark_bins: int = 2  # painted cut marks extend this many bins either side of a cut
 
 
-def _rand(key, bounds, shape=()):
-    return jax.random.uniform(key, shape, minval=bounds[0], maxval=bounds[1])
-
-
-def _yaw_quat(yaw: jnp.ndarray) -> jnp.ndarray:
-    return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-
-
 def blade_edge_in_tool(cfg: ChopConfig) -> jnp.ndarray:
     """(3,) centre of the blade's edge in the knife frame, m."""
     return jnp.array([0.0, 0.0, -cfg.handle_half_size[2] - 2 * cfg.blade_half_height])
@@ -234,20 +227,20 @@ class ChopTask(Task):
     def reset_task(self, key, data):
         c = self.cfg
         keys = jax.random.split(key, 10)
-        board_yaw = jnp.pi / 2 + jnp.deg2rad(_rand(keys[0], c.board_yaw_deg))
-        board_pos = jnp.array([_rand(keys[1], c.board_x), _rand(keys[2], c.board_y), c.board_half_size[2]])
-        pepper_yaw = board_yaw + jnp.deg2rad(_rand(keys[3], c.pepper_yaw_deg))
+        board_yaw = jnp.pi / 2 + jnp.deg2rad(uniform(keys[0], c.board_yaw_deg))
+        board_pos = jnp.array([uniform(keys[1], c.board_x), uniform(keys[2], c.board_y), c.board_half_size[2]])
+        pepper_yaw = board_yaw + jnp.deg2rad(uniform(keys[3], c.pepper_yaw_deg))
         board_x_axis = jnp.array([jnp.cos(board_yaw), jnp.sin(board_yaw), 0.0])
-        pepper_pos = (board_pos + board_x_axis * _rand(keys[4], c.pepper_offset)
+        pepper_pos = (board_pos + board_x_axis * uniform(keys[4], c.pepper_offset)
                       + jnp.array([0.0, 0.0, c.board_half_size[2] + c.progress.pepper_radius]))
-        rack_yaw = jnp.deg2rad(_rand(keys[5], c.rack_yaw_deg))
-        rack_pos = jnp.array([_rand(keys[6], c.rack_x), _rand(keys[7], c.rack_y), 0.0])
-        tool_pose = jnp.concatenate([rack_pos + jnp.array([0.0, 0.0, c.hang_height]), _yaw_quat(rack_yaw)])
+        rack_yaw = jnp.deg2rad(uniform(keys[5], c.rack_yaw_deg))
+        rack_pos = jnp.array([uniform(keys[6], c.rack_x), uniform(keys[7], c.rack_y), 0.0])
+        tool_pose = jnp.concatenate([rack_pos + jnp.array([0.0, 0.0, c.hang_height]), yaw_quat(rack_yaw)])
         qpos = data.qpos.at[self.tool_qpos_adr:self.tool_qpos_adr + 7].set(tool_pose)
         mocap_pos = (data.mocap_pos.at[self.board_mocap].set(board_pos).at[self.pepper_mocap].set(pepper_pos)
                      .at[self.rack_mocap].set(rack_pos))
-        mocap_quat = (data.mocap_quat.at[self.board_mocap].set(_yaw_quat(board_yaw))
-                      .at[self.pepper_mocap].set(_yaw_quat(pepper_yaw)).at[self.rack_mocap].set(_yaw_quat(rack_yaw)))
+        mocap_quat = (data.mocap_quat.at[self.board_mocap].set(yaw_quat(board_yaw))
+                      .at[self.pepper_mocap].set(yaw_quat(pepper_yaw)).at[self.rack_mocap].set(yaw_quat(rack_yaw)))
         data = data.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
         task_state = {
             "cut": jnp.zeros((c.progress.num_bins,), bool),

@@ -22,7 +22,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from foarjax.common.geometry import matrix_to_rotation_6d
+from foarjax.common.geometry import matrix_to_rotation_6d, yaw_quat
+from foarjax.common.sampling import uniform
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig
@@ -122,14 +123,6 @@ class PeelConfig:
     colour_jitter: float = 0.08  # per-episode +- change of cucumber, peeler and table colours
 
 
-def _rand(key, bounds, shape=()):
-    return jax.random.uniform(key, shape, minval=bounds[0], maxval=bounds[1])
-
-
-def _yaw_quat(yaw: jnp.ndarray) -> jnp.ndarray:
-    return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
-
-
 def blade_bottom_in_tool(cfg: PeelConfig) -> jnp.ndarray:
     """(3,) centre of the blade's bottom face in the peeler frame, m."""
     return jnp.array([0.0, 0.0, -cfg.handle_half_size[2] - cfg.shank_length - 2 * cfg.blade_half_size[1]])
@@ -203,15 +196,15 @@ class PeelTask(Task):
     def reset_task(self, key, data):
         c = self.cfg
         keys = jax.random.split(key, 8)
-        cucumber_yaw = jnp.pi / 2 + jnp.deg2rad(_rand(keys[0], c.cucumber_yaw_deg))
-        cucumber_pos = jnp.array([_rand(keys[1], c.cucumber_x), _rand(keys[2], c.cucumber_y), c.cucumber_radius])
-        rack_yaw = jnp.deg2rad(_rand(keys[3], c.rack_yaw_deg))
-        rack_pos = jnp.array([_rand(keys[4], c.rack_x), _rand(keys[5], c.rack_y), 0.0])
-        rack_quat = _yaw_quat(rack_yaw)
+        cucumber_yaw = jnp.pi / 2 + jnp.deg2rad(uniform(keys[0], c.cucumber_yaw_deg))
+        cucumber_pos = jnp.array([uniform(keys[1], c.cucumber_x), uniform(keys[2], c.cucumber_y), c.cucumber_radius])
+        rack_yaw = jnp.deg2rad(uniform(keys[3], c.rack_yaw_deg))
+        rack_pos = jnp.array([uniform(keys[4], c.rack_x), uniform(keys[5], c.rack_y), 0.0])
+        rack_quat = yaw_quat(rack_yaw)
         tool_pose = jnp.concatenate([rack_pos + jnp.array([0.0, 0.0, c.hang_height]), rack_quat])
         qpos = data.qpos.at[self.tool_qpos_adr:self.tool_qpos_adr + 7].set(tool_pose)
         mocap_pos = data.mocap_pos.at[self.cucumber_mocap].set(cucumber_pos).at[self.rack_mocap].set(rack_pos)
-        mocap_quat = (data.mocap_quat.at[self.cucumber_mocap].set(_yaw_quat(cucumber_yaw))
+        mocap_quat = (data.mocap_quat.at[self.cucumber_mocap].set(yaw_quat(cucumber_yaw))
                       .at[self.rack_mocap].set(rack_quat))
         data = data.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
         n = c.progress.num_cells

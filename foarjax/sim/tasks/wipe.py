@@ -32,7 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.common.geometry import euler_to_matrix, matrix_to_rotation_6d, quat_to_matrix
+from foarjax.common.geometry import (euler_to_matrix, matrix_to_rotation_6d, quat_from_euler, quat_mul,
+                                     quat_to_matrix, yaw_quat)
+from foarjax.common.sampling import uniform
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig
@@ -43,6 +45,21 @@ from foarjax.sim.tasks.registry import replace_config
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
+
+# The disturbances of wipe_general (``WipeConfig.disturbance``): the one list the commands and the evaluation
+# read; "both" is the command line's short name of "rewrite+move".
+DISTURBANCES = ("none", "rewrite", "move", "rewrite+move")
+DISTURBANCE_ALIASES = {"both": "rewrite+move"}
+
+
+def disturbance_name(text: str) -> str:
+    """The ``WipeConfig.disturbance`` that ``text`` names (one of ``DISTURBANCES`` or an alias such as "both");
+    ValueError listing the choices otherwise."""
+    name = DISTURBANCE_ALIASES.get(text, text)
+    if name not in DISTURBANCES:
+        choices = ", ".join(DISTURBANCES + tuple(DISTURBANCE_ALIASES))
+        raise ValueError(f"unknown disturbance {text!r}; choose one of {choices}")
+    return name
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,26 +117,6 @@ class WipeConfig:
     lift_height: float = 0.03  # tool this far above its start counts as grasped (ASR grasp)
 
 
-def _rand(key, bounds, shape=()):
-    return jax.random.uniform(key, shape, minval=bounds[0], maxval=bounds[1])
-
-
-def _quat_from_euler(angles: jnp.ndarray) -> jnp.ndarray:
-    """(3,) Euler (rx, ry, rz), R = Rz Ry Rx -> quaternion (w, x, y, z)."""
-    half = angles / 2
-    cx, cy, cz = jnp.cos(half)
-    sx, sy, sz = jnp.sin(half)
-    return jnp.array([cz * cy * cx + sz * sy * sx, cz * cy * sx - sz * sy * cx,
-                      cz * sy * cx + sz * cy * sx, sz * cy * cx - cz * sy * sx])
-
-
-def _quat_mul(a, b):
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return jnp.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
-
-
 def erased_fraction(task_state: dict) -> jnp.ndarray:
     """() float: the fraction of all ink ever written (rewrites included) that is erased now."""
     return 1.0 - jnp.sum(task_state["ink"]) / jnp.maximum(jnp.sum(task_state["ink_ever"]), 1)
@@ -131,6 +128,8 @@ class WipeTask(Task):
     tool_handle_geom_name = "handle"
 
     def __init__(self, cfg: WipeConfig):
+        if cfg.disturbance not in DISTURBANCES:
+            raise ValueError(f"WipeConfig.disturbance: unknown {cfg.disturbance!r}; known: {list(DISTURBANCES)}")
         if cfg.disturbance != "none" and not cfg.general:
             raise ValueError("disturbances are defined for wipe_general only (set general=True)")
         self.handle_width = 2 * cfg.handle_half_size[1]
@@ -206,25 +205,25 @@ class WipeTask(Task):
     def reset_task(self, key, data):
         c = self.cfg
         keys = jax.random.split(key, 12)
-        yaw = jnp.deg2rad(_rand(keys[0], c.board_yaw_deg))
+        yaw = jnp.deg2rad(uniform(keys[0], c.board_yaw_deg))
         if c.general:
-            tilt = jnp.deg2rad(_rand(keys[1], (-c.general_tilt_deg, c.general_tilt_deg), (2,)))
-            height = _rand(keys[2], c.general_height)
+            tilt = jnp.deg2rad(uniform(keys[1], (-c.general_tilt_deg, c.general_tilt_deg), (2,)))
+            height = uniform(keys[2], c.general_height)
         else:
             tilt = jnp.zeros(2)
             height = jnp.asarray(c.board_half_size[2])
         board_euler = jnp.array([tilt[0], tilt[1], yaw])
-        board_pos = jnp.array([_rand(keys[3], c.board_x), _rand(keys[4], c.board_y), height])
-        board_quat = _quat_from_euler(board_euler)
-        eraser_yaw = jnp.deg2rad(_rand(keys[5], c.eraser_yaw_deg))
-        eraser_pos = jnp.array([_rand(keys[6], c.eraser_x), _rand(keys[7], c.eraser_y), c.pad_half_size[2]])
+        board_pos = jnp.array([uniform(keys[3], c.board_x), uniform(keys[4], c.board_y), height])
+        board_quat = quat_from_euler(board_euler)
+        eraser_yaw = jnp.deg2rad(uniform(keys[5], c.eraser_yaw_deg))
+        eraser_pos = jnp.array([uniform(keys[6], c.eraser_x), uniform(keys[7], c.eraser_y), c.pad_half_size[2]])
         eraser_quat = jnp.array([jnp.cos(eraser_yaw / 2), 0.0, 0.0, jnp.sin(eraser_yaw / 2)])
         qpos = data.qpos.at[self.tool_qpos_adr:self.tool_qpos_adr + 7].set(jnp.concatenate([eraser_pos, eraser_quat]))
         data = data.replace(qpos=qpos, mocap_pos=data.mocap_pos.at[self.board_mocap].set(board_pos),
                             mocap_quat=data.mocap_quat.at[self.board_mocap].set(board_quat))
         ink = self._ink_strokes(keys[8])
         move_dir = jax.random.uniform(keys[9], (), minval=0.0, maxval=2 * math.pi)
-        move_len = _rand(keys[10], c.move_distance)
+        move_len = uniform(keys[10], c.move_distance)
         k_yaw, k_rewrite, k_colour = jax.random.split(keys[11], 3)
         task_state = {
             "ink": ink, "ink_ever": ink,
@@ -252,9 +251,8 @@ class WipeTask(Task):
             frac = jnp.where(task_state["disturbed_at"] >= 0, jnp.clip(since / self.move_steps, 0.0, 1.0), 0.0)
         rot0 = quat_to_matrix(task_state["board_quat0"])
         offset = rot0[:, :2] @ (frac * task_state["move_offset"])
-        half = frac * task_state["move_yaw"] / 2
-        turn = jnp.array([jnp.cos(half), 0.0, 0.0, jnp.sin(half)])
-        return task_state["board_pos0"] + offset, _quat_mul(task_state["board_quat0"], turn)
+        turn = yaw_quat(frac * task_state["move_yaw"])
+        return task_state["board_pos0"] + offset, quat_mul(task_state["board_quat0"], turn)
 
     def disturbance_fires(self, task_state: dict, step: jnp.ndarray) -> jnp.ndarray:
         """() bool: the disturbance fires at control step ``step`` (not yet fired, and the erased fraction of
