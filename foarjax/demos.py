@@ -10,13 +10,13 @@ writes the previews of the first episode into ``<out>/preview/`` (``foarjax.coll
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 
 from foarjax import _xla_env
-from foarjax.collect.generate import DISTURBANCES, TASKS, DemoRequest
+from foarjax.collect.generate import TASKS, DemoRequest
+from foarjax.common.disturbances import DISTURBANCE_CHOICES
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -42,7 +42,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--batch", type=int, default=None,
                         help="episodes per vmapped rollout (default: min(num, 8); GPUs like 1024+)")
     parser.add_argument("--no-render", action="store_true", help="skip RGB-D rendering (no rgb/depth fields)")
-    parser.add_argument("--disturbance", default="none", choices=DISTURBANCES,
+    parser.add_argument("--disturbance", default="none", choices=DISTURBANCE_CHOICES,
                         help="robustness disturbance for wipe_general: new ink, board moved, or both (default none)")
     parser.add_argument("--max-steps", type=int, default=None,
                         help="cap the episode length in control steps at 10 Hz (default: the task's)")
@@ -97,6 +97,7 @@ def main(argv=None) -> int:
 def _generate_and_report(args) -> int:
     from foarjax.collect.generate import format_summary, generate_demos
     from foarjax.collect.previews import write_previews
+    from foarjax.common.atomic_io import write_json_atomic
 
     start = time.perf_counter()
     summary = generate_demos(args.request)
@@ -108,9 +109,7 @@ def _generate_and_report(args) -> int:
     print(format_summary(summary))
     for name, path in summary.get("preview", {}).items():
         print(f"{'preview ' + name:<15}  {path}")
-    with open(os.path.join(args.out, "demos_summary.json.partial"), "w") as f:
-        json.dump(summary, f, indent=1)
-    os.replace(os.path.join(args.out, "demos_summary.json.partial"), os.path.join(args.out, "demos_summary.json"))
+    write_json_atomic(os.path.join(args.out, "demos_summary.json"), summary)
     return 0
 
 

@@ -19,9 +19,9 @@ import os
 import sys
 
 from foarjax import _xla_env
+from foarjax.common.disturbances import DISTURBANCE_CHOICES, disturbance_name
 
 REACTIVE_CHOICES = ("on", "off", "phi1", "detect")
-DISTURBANCE_CHOICES = ("none", "rewrite", "move", "rewrite+move", "both")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -60,8 +60,7 @@ def parse_args(argv=None) -> argparse.Namespace:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
     if args.videos < 0:
         parser.error(f"--videos must be >= 0, got {args.videos}")
-    if args.disturbance == "both":
-        args.disturbance = "rewrite+move"
+    args.disturbance = disturbance_name(args.disturbance)
     return args
 
 

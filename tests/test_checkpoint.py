@@ -223,3 +223,41 @@ def test_weights_of_other_sizes_name_their_preset(tmp_path):
     run = _run_with_config_of(tmp_path, policy_preset("tiny", "foar"), policy_preset("small", "foar"))
     with pytest.raises(ValueError, match="config says 'foar', weights are 'foar' of preset 'tiny'"):
         load_trained_policy(run)
+
+
+def test_resuming_weights_of_another_policy_says_config_says_x_weights_are_y(tmp_path):
+    import jax
+
+    from foarjax import policy as policy_lib
+    from foarjax.training.loop import restore_train_state
+    from foarjax.training.step import TrainConfig, init_train_state
+
+    rise = policy_lib.policy_preset("tiny", "rise")
+    run = _run_with_config_of(tmp_path, policy_lib.policy_preset("tiny", "foar"), rise)
+    like = jax.eval_shape(lambda: init_train_state(policy_lib.get("rise"), rise, TrainConfig()))
+    with pytest.raises(ValueError) as info:
+        restore_train_state(run, like, rise)
+    message = str(info.value)
+    assert "config says 'rise', weights are 'foar'" in message
+    assert "\n" not in message and len(message) < 400
+
+
+def test_a_run_of_a_registered_task_loads_for_evaluation(tmp_path, monkeypatch):
+    """A task added with ``sim.register_task`` loads like a built-in one; before it is registered the message
+    says how to make it known."""
+    from foarjax import sim
+    from foarjax.data.pipeline import PipelineConfig
+    from foarjax.policy import policy_preset
+    from foarjax.runs.artifacts import load_trained_policy
+    from foarjax.sim.tasks import registry
+    from untrained_run import write_untrained_run
+
+    monkeypatch.setattr(registry, "_FACTORIES", dict(registry._FACTORIES))  # the registration ends with the test
+    cfg = policy_preset("tiny", "rise")
+    pipeline = PipelineConfig(image_size=cfg.image_size, ft_history=cfg.ft_history, horizon=cfg.action_horizon)
+    run = write_untrained_run(str(tmp_path), cfg, pipeline, "wipe_toy", sim.make("wipe").cfg, step=2)
+    with pytest.raises(ValueError, match="unknown task 'wipe_toy'.*sim.register_task it before loading"):
+        load_trained_policy(run)
+    sim.register_task("wipe_toy", "foarjax.sim.tasks.wipe:make_wipe")
+    trained = load_trained_policy(run)
+    assert trained.task == "wipe_toy" and trained.step == 2 and trained.task_overrides == {}

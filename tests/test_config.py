@@ -61,3 +61,20 @@ def test_fixed_length_tuple_fields_round_trip():
     assert from_dict(Box, to_dict(cfg)) == cfg
     with pytest.raises(ValueError, match="expected 3 values"):
         apply_overrides(Box(), ["lo=(1, 2)"])
+
+
+def test_the_kernel_map_search_variable_fills_a_new_runs_config(monkeypatch):
+    """``$FOARJAX_KERNEL_MAP_SEARCH`` becomes the run's ``policy.point_encoder.kernel_map_search`` (and so its
+    config.json) when the config leaves it None; an explicit field wins; a bad value is one line naming it."""
+    from foarjax.training.configs import RunConfig, resolve_configs
+
+    run = RunConfig(task="wipe", policy="rise", preset="tiny")
+    monkeypatch.delenv("FOARJAX_KERNEL_MAP_SEARCH", raising=False)
+    assert resolve_configs(run).policy.point_encoder.kernel_map_search is None
+    monkeypatch.setenv("FOARJAX_KERNEL_MAP_SEARCH", "bisect_flat")
+    assert resolve_configs(run).policy.point_encoder.kernel_map_search == "bisect_flat"
+    explicit = resolve_configs(run, ["policy.point_encoder.kernel_map_search=sort"])
+    assert explicit.policy.point_encoder.kernel_map_search == "sort"
+    monkeypatch.setenv("FOARJAX_KERNEL_MAP_SEARCH", "bsearch")
+    with pytest.raises(ValueError, match=r"^\$FOARJAX_KERNEL_MAP_SEARCH: unknown kernel-map search method 'bsearch'"):
+        resolve_configs(run)

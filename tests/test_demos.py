@@ -89,8 +89,7 @@ def test_argument_errors(capsys):
     assert (args.out, args.batch, args.camera) == (os.path.join("data", "chop"), 3, (32, 24))
 
 
-def test_previews_of_a_synthetic_dataset(tmp_path):
-    o3d = pytest.importorskip("open3d", exc_type=ImportError)  # also when libusb-1.0 is missing
+def test_previews_of_a_synthetic_dataset(tmp_path, o3d):
 
     episodes = synthetic_episode_batch(np.random.default_rng(0))
     write_dataset(tmp_path / "ds", episodes, task="wipe", generator_config={})

@@ -173,7 +173,9 @@ def test_chunk_camera_world_round_trip_and_reference():
     np.testing.assert_allclose(back, world, atol=5e-5)
 
 
-@pytest.mark.parametrize("switch", ["off", "phi1", "detect"])
+# "off" in every run; "phi1" and "detect" compile a closed loop each (~1.5 min on a 2-core CPU): with -m slow
+@pytest.mark.parametrize("switch", ["off", pytest.param("phi1", marks=pytest.mark.slow),
+                                    pytest.param("detect", marks=pytest.mark.slow)])
 def test_reactive_switches(trained, switch):
     """Each ablation switch; "off" also feeds env 1 a NaN chunk, "detect" runs a sensor that drops out.
     "phi1" runs its 9 steps as three jitted calls of 3 (steps_per_call): the step-8 checks below read the

@@ -46,7 +46,8 @@ def _stream_text(nb) -> str:
                    for output in cell.outputs if output.output_type == "stream")
 
 
-@pytest.mark.slow  # 3-6 min on a 2-core CPU, nearly all of it compiling the simulator, train step and closed loop
+# 3-6 min on a 2-core CPU, nearly all of it compiling the simulator, train step and closed loop; it runs in
+# every run of the suite (CI included): the notebook is the library's face
 def test_quickstart_notebook_runs(tmp_path, monkeypatch):
     out, work, jupyter = tmp_path / "out", tmp_path / "work", tmp_path / "jupyter"
     work.mkdir()

@@ -6,11 +6,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from foarjax._xla_env import CPU_XLA_FLAGS
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # the scaling benchmark on 2 host devices (~1 min on a 2-core CPU); tests/test_data_parallel.py checks the same equality
 def test_scaling_loss_curve_matches_one_device(tmp_path):
     out = tmp_path / "scaling.json"
     # The run is a few steps, so compiling dominates: LLVM's -O0 halves the compile (and changes no result

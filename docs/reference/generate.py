@@ -27,9 +27,10 @@ out = ["# Command-line reference", "",
        "| command | job |", "|---|---|"]
 out += [f"| [`python -m foarjax.{c}`](#{c}) | {job} |" for c, job in cmds]
 out += ["", "Environment: `FOARJAX_CACHE_DIR` moves the persistent compilation cache (default",
-        "`~/.cache/foarjax/jax`); `FOARJAX_KERNEL_MAP_SEARCH` picks the sparse encoder's kernel-map search",
-        "(`bisect_flat`, `scan`, `scan_unrolled`, `sort`, `compare_all`; default `scan` on the CPU, `bisect_flat`",
-        "on GPUs) where the config leaves `policy.point_encoder.kernel_map_search` unset. Exit status: 0 on",
+        "`~/.cache/foarjax/jax`); `FOARJAX_KERNEL_MAP_SEARCH` (`bisect_flat`, `scan`, `scan_unrolled`, `sort`,",
+        "`compare_all`) fills a new training run's `policy.point_encoder.kernel_map_search` where the config",
+        "leaves it unset (default `scan` on the CPU, `bisect_flat` on GPUs); the run's config.json records it,",
+        "and evaluation uses what the run recorded. Exit status: 0 on",
         "success, 2 for a bad argument or input (the message names it), 130 / 143 after SIGINT / SIGTERM.", ""]
 for c, _ in cmds:
     text = subprocess.run([sys.executable, "-m", f"foarjax.{c}", "--help"], capture_output=True, text=True,
@@ -129,7 +130,7 @@ M = {
   "coord_rounding": "voxel coordinates: `floor` (equal-width voxels) or `trunc` (the authors' truncation toward zero)",
   "bn1_momentum": "BatchNorm momentum of the stem",
   "bn_momentum": "BatchNorm momentum of the blocks",
-  "kernel_map_search": "how the kernel maps search the sorted site keys: `bisect_flat`, `scan`, `scan_unrolled`, `sort`, `compare_all` (same maps, different speed and compile time); None: `$FOARJAX_KERNEL_MAP_SEARCH`, else `scan` on the CPU and `bisect_flat` on GPUs",
+  "kernel_map_search": "how the kernel maps search the sorted site keys: `bisect_flat`, `scan`, `scan_unrolled`, `sort`, `compare_all` (same maps, different speed and compile time); None: `scan` on the CPU and `bisect_flat` on GPUs (`train` fills it from `$FOARJAX_KERNEL_MAP_SEARCH` when that is set)",
  },
  "TransformerConfig": {
   "d_model": "token width",

@@ -13,9 +13,9 @@ import time
 from typing import Optional
 
 from foarjax.common.atomic_io import folder_bytes
+from foarjax.common.disturbances import disturbance_name
 
 TASKS = ("wipe", "wipe_general", "peel", "chop")  # the built-in ones (``sim.TASK_NAMES``, without importing MuJoCo)
-DISTURBANCES = ("none", "rewrite", "move", "both")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,8 +46,7 @@ class DemoRequest:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-        if self.disturbance not in DISTURBANCES:
-            raise ValueError(f"unknown disturbance {self.disturbance!r}; choose one of {', '.join(DISTURBANCES)}")
+        disturbance_name(self.disturbance)  # ValueError naming the choices
         if self.disturbance != "none" and self.task != "wipe_general":
             raise ValueError(f"--disturbance {self.disturbance} applies to wipe_general only, not {self.task}")
         if self.camera is not None and (len(self.camera) != 2 or min(self.camera) < 1):
@@ -66,7 +65,7 @@ def build_task(request: "DemoRequest"):
         width, height = request.camera
         changes["camera"] = dataclasses.replace(task.cfg.camera, width=width, height=height)
     if request.disturbance != "none":
-        changes["disturbance"] = "rewrite+move" if request.disturbance == "both" else request.disturbance
+        changes["disturbance"] = disturbance_name(request.disturbance)
     return sim.make(request.task, **changes) if changes else task
 
 

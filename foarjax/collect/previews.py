@@ -5,21 +5,17 @@ from __future__ import annotations
 
 import os
 
-from foarjax.common.atomic_io import save_figure_atomic
+from foarjax.common.atomic_io import atomic_target, new_figure, save_figure_atomic
 
 
 def contact_sheet(path: str, rgb, fps: int, max_frames: int = 12) -> None:
     """PNG grid of up to ``max_frames`` evenly spaced RGB frames (T, H, W, 3) uint8, titled by time."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
     frames = np.unique(np.linspace(0, len(rgb) - 1, min(max_frames, len(rgb))).round().astype(int))
     cols = min(4, len(frames))
     rows = -(-len(frames) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.4 * rows), squeeze=False)
+    fig, axes = new_figure(rows, cols, figsize=(3 * cols, 2.4 * rows), squeeze=False)
     for ax in axes.flat:
         ax.axis("off")
     for ax, t in zip(axes.flat, frames):
@@ -32,10 +28,6 @@ def contact_sheet(path: str, rgb, fps: int, max_frames: int = 12) -> None:
 def ft_plot(path: str, episode: dict, fps: int, ft_rate: int) -> None:
     """PNG: force (3 axes + |F|), torque (3 axes + |τ|), progress and phase over time, with the
     future-contact labels shaded as training computes them (default thresholds, ±2 s window, tared)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
     from foarjax.data import frame_ft_indices
@@ -45,7 +37,7 @@ def ft_plot(path: str, episode: dict, fps: int, ft_rate: int) -> None:
     frame_time = np.arange(len(episode["progress"])) / fps
     labels = np.asarray(contact_labels(PipelineConfig(ft_rate=float(ft_rate)), ft,
                                        frame_ft_indices(ft_time, frame_time)))
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    fig, axes = new_figure(3, 1, figsize=(9, 7), sharex=True)
     for ax, offset, unit, name in ((axes[0], 0, "N", "F"), (axes[1], 3, "N·m", "τ")):
         for i, axis in enumerate("xyz"):
             ax.plot(ft_time, ft[:, offset + i], lw=0.8, label=f"{name}{axis}")
@@ -91,26 +83,25 @@ def write_point_cloud_ply(path: str, points, colours) -> str:
     """
     import numpy as np
 
-    tmp = f"{path}.partial.ply"
     o3d, why_not = import_open3d()
-    if o3d is not None:
-        cloud = o3d.geometry.PointCloud()
-        cloud.points = o3d.utility.Vector3dVector(np.asarray(points, np.float64))
-        cloud.colors = o3d.utility.Vector3dVector(np.asarray(colours, np.float64) / 255.0)
-        if not o3d.io.write_point_cloud(tmp, cloud):
-            raise OSError(f"open3d could not write {tmp}")
-        writer = "open3d"
-    else:
-        header = ("ply\nformat ascii 1.0\n"
-                  f"element vertex {len(points)}\n"
-                  "property float x\nproperty float y\nproperty float z\n"
-                  "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-        with open(tmp, "w") as f:
-            f.write(header)
-            for (x, y, z), (r, g, b) in zip(np.asarray(points), np.asarray(colours)):
-                f.write(f"{x:.5f} {y:.5f} {z:.5f} {r} {g} {b}\n")
-        writer = f"ascii ({why_not})"
-    os.replace(tmp, path)
+    with atomic_target(path, ".ply") as tmp:
+        if o3d is not None:
+            cloud = o3d.geometry.PointCloud()
+            cloud.points = o3d.utility.Vector3dVector(np.asarray(points, np.float64))
+            cloud.colors = o3d.utility.Vector3dVector(np.asarray(colours, np.float64) / 255.0)
+            if not o3d.io.write_point_cloud(tmp, cloud):
+                raise OSError(f"open3d could not write {tmp}")
+            writer = "open3d"
+        else:
+            header = ("ply\nformat ascii 1.0\n"
+                      f"element vertex {len(points)}\n"
+                      "property float x\nproperty float y\nproperty float z\n"
+                      "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+            with open(tmp, "w") as f:
+                f.write(header)
+                for (x, y, z), (r, g, b) in zip(np.asarray(points), np.asarray(colours)):
+                    f.write(f"{x:.5f} {y:.5f} {z:.5f} {r} {g} {b}\n")
+            writer = f"ascii ({why_not})"
     return writer
 
 

@@ -2,7 +2,7 @@
 
 A crash or interrupt therefore never leaves a half-written file under the final name. Text and JSON
 (``write_text_atomic``, ``write_json_atomic``), figures (``save_figure_atomic``), and any file a library
-writes by path (``atomic_target``: videos, point clouds). Also ``folder_bytes``, the size of what was written.
+writes by path (``atomic_target``: videos, point clouds); ``new_figure`` makes figures for them without pyplot. Also ``folder_bytes``, the size of what was written.
 """
 
 from __future__ import annotations
@@ -67,16 +67,28 @@ def atomic_target(path: str, suffix: str | None = None) -> Iterator[str]:
         raise
 
 
-def save_figure_atomic(fig, path: str, *, dpi: int = 110) -> str:
-    """Save a matplotlib figure (format from the extension) atomically and close it; returns ``path``."""
-    import matplotlib.pyplot as plt
+def new_figure(nrows: int = 1, ncols: int = 1, **subplots_kw):
+    """``(fig, axes)`` like ``plt.subplots`` but outside pyplot: no backend is chosen or switched (a notebook's
+    inline backend stays as it was) and nothing is left open. Show one in a notebook by evaluating ``fig``."""
+    from matplotlib.figure import Figure
 
+    figure_kw = {k: subplots_kw.pop(k) for k in ("figsize", "dpi") if k in subplots_kw}
+    fig = Figure(**figure_kw)
+    return fig, fig.subplots(nrows, ncols, **subplots_kw)
+
+
+def save_figure_atomic(fig, path: str, *, dpi: int = 110) -> str:
+    """Save a matplotlib figure (format from the extension) atomically; returns ``path``. A pyplot figure is
+    closed afterwards (one from ``new_figure`` has nothing to close)."""
     suffix = os.path.splitext(path)[1] or ".png"
     try:
         with atomic_target(path, suffix) as tmp:
             fig.savefig(tmp, dpi=dpi, format=suffix.lstrip("."))
     finally:
-        plt.close(fig)
+        if getattr(fig.canvas, "manager", None) is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(fig)
     return path
 
 

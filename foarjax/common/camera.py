@@ -11,7 +11,6 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.common.geometry import invert_transform, transform_points
 
 Vec3 = tuple[float, float, float]
 
@@ -143,17 +142,3 @@ def depth_to_points(depth: jnp.ndarray, intrinsics: jnp.ndarray) -> tuple[jnp.nd
     z = depth.astype(jnp.float32)
     points = jnp.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1)
     return points.reshape(*depth.shape[:-2], height * width, 3), (z > 0).reshape(*depth.shape[:-2], -1)
-
-
-def points_camera_to_world(points: jnp.ndarray, cam_to_world: jnp.ndarray) -> jnp.ndarray:
-    """(..., N, 3) camera-frame points -> world frame with ``cam_to_world`` (..., 4, 4)."""
-    return transform_points(cam_to_world, points)
-
-
-def project_points(points_world: jnp.ndarray, intrinsics: jnp.ndarray, cam_to_world: jnp.ndarray
-                   ) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """World points (..., N, 3) -> (pixel coordinates (..., N, 2) as (u, v), camera-frame depth (..., N))."""
-    cam = transform_points(invert_transform(cam_to_world), points_world)
-    z = cam[..., 2]
-    uv = jnp.einsum("...ij,...nj->...ni", intrinsics[..., :2, :], cam / z[..., None])
-    return uv, z

@@ -175,7 +175,9 @@ def _check_dataset(arrays: dict, cfg: PipelineConfig) -> None:
 @dataclasses.dataclass(frozen=True)
 class BatchSampler:
     """``sampler(key, batch_size) -> (batch, metrics)``; ``sampler.gather(key, frame_index)`` builds the
-    batch for chosen global step indices (B,). Both are jitted.
+    batch for chosen global step indices (B,). Both are jitted. ``sampler.sample_from(data, key, batch_size)``
+    is the same program with the dataset an explicit argument (``sampler.data``, the device arrays and
+    tables), for callers that place the data themselves (the training loop replicates it on its mesh).
 
     metrics: empty_clouds () int32 (samples whose crop left no point; their mask is all False),
     mean_points () float32, action_out_of_range () float32 (fraction of normalized xyz/width targets
@@ -184,6 +186,8 @@ class BatchSampler:
 
     sample: object
     gather: object
+    sample_from: object
+    data: dict
     valid_frames: jnp.ndarray
     contact_labels: jnp.ndarray
 
@@ -242,7 +246,7 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
     gather_jit = jax.jit(functools.partial(_gather, cfg=cfg, norm_stats=norm_stats))
     sample_jit = jax.jit(functools.partial(_sample, cfg=cfg, norm_stats=norm_stats), static_argnums=2)
     return BatchSampler(sample=functools.partial(sample_jit, data), gather=functools.partial(gather_jit, data),
-                        valid_frames=tables["valid_frames"], contact_labels=tables["labels"])
+                        sample_from=sample_jit, data=data, valid_frames=tables["valid_frames"], contact_labels=tables["labels"])
 
 
 def contact_labels(cfg: PipelineConfig, ft, frame_ft_index, ft_length=None) -> jnp.ndarray:

@@ -39,13 +39,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from foarjax.common.chunked_loop import ChunkedLoop
+from foarjax.common.disturbances import DISTURBANCES
 from foarjax.control import Controller, ReactiveConfig, init_controller, should_infer
 from foarjax.evaluation.interface import (FTHistory, act, chunk_to_world, fill_nonfinite,  # noqa: F401
                                           init_ft_history, next_target, observe, push_ft_history, start_ft,
                                           update_ft, world_to_chunk)
 
 REACTIVE_SWITCHES = {"on": "reactive", "off": "no_reactive", "phi1": "force_phi_one", "detect": "detect"}
-DISTURBANCES = ("none", "rewrite", "move", "rewrite+move")
 _POLICY_KEY_SALT = 0x51A7
 
 
@@ -67,7 +67,7 @@ class EvalConfig:
     batch: int = 4
     max_steps: Optional[int] = None
     reactive: ReactiveConfig = ReactiveConfig()
-    disturbance: Literal["none", "rewrite", "move", "rewrite+move"] = "none"
+    disturbance: Literal[DISTURBANCES] = "none"
     seed: int = 0
     video_episodes: int = 1
     inference_dtype: Optional[Literal["float32", "bfloat16"]] = None
@@ -153,7 +153,33 @@ def _check_compatible(task, trained, reactive: ReactiveConfig) -> None:
                          f"{reactive.ensemble.action_dim}) must match the policy's chunks ({cfg.action_horizon}, {cfg.action_dim})")
 
 
-def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarray], dict]:
+def _check_keys(keys):
+    keys = jnp.asarray(keys)
+    if keys.ndim != 2 or keys.shape[1] != 2 or keys.shape[0] < 1:
+        raise ValueError(f"keys: expected shape (B, 2) with B >= 1 (jax.random.split(key, B)), got {keys.shape}")
+    return keys
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoop:
+    """What ``make_closed_loop`` returns. ``loop(keys)`` runs the episodes of ``keys`` (B, 2) with the
+    trained weights (one compile per B); ``loop.compile(keys)`` compiles ahead for that batch shape and
+    returns ``compiled(params, model_state, keys)``, whose first two arguments are ``loop.weights``."""
+
+    loop: ChunkedLoop
+    weights: tuple  # (params, model_state)
+    num_steps: int  # control steps per episode
+    policy_cfg: object  # the policy's config as sampled (inference_dtype applied)
+    reactive: ReactiveConfig
+
+    def __call__(self, keys: jnp.ndarray) -> dict:
+        return self.loop(*self.weights, _check_keys(keys))
+
+    def compile(self, keys: jnp.ndarray):
+        return self.loop.compile(*self.weights, _check_keys(keys))
+
+
+def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> ClosedLoop:
     """``run(keys (B, 2)) -> dict`` of numpy-convertible arrays (one compile per B):
 
     metrics: task metrics of the final state (B,) each, plus ft_fault and action_fault (0/1), nonfinite_ft
@@ -165,8 +191,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
     world target, valid (a chunk covered the step), shifted, use_contact, progress; inferred (T,) bool.
     frames: (B_v, F, H, W, 3) uint8 for the first ``video_episodes`` envs; inference_count () int32;
     ft_history: (B, T_o, 6) final history (camera frame, N, N·m); ft_samples (B, T, 10, 6) with record_ft.
-    ``run.compile(keys)`` compiles ahead for that batch shape and returns ``compiled(params, model_state,
-    keys)``; ``run.weights`` are the (params, model_state) it takes first. With ``eval_cfg.steps_per_call``
+    See ``ClosedLoop`` for compiling ahead. With ``eval_cfg.steps_per_call``
     the scan runs as several jitted calls of that many steps (``foarjax.common.chunked_loop``).
     """
     policy_cfg = trained.policy_cfg
@@ -252,21 +277,8 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> Callable[[jnp.ndarr
 
     loop = ChunkedLoop(init, body, finish, num_steps=num_steps, steps_per_call=eval_cfg.steps_per_call)
 
-    def check_keys(keys):
-        keys = jnp.asarray(keys)
-        if keys.ndim != 2 or keys.shape[1] != 2 or keys.shape[0] < 1:
-            raise ValueError(f"keys: expected shape (B, 2) with B >= 1 (jax.random.split(key, B)), got {keys.shape}")
-        return keys
-
-    def run(keys: jnp.ndarray) -> dict:
-        return loop(trained.params, trained.model_state, check_keys(keys))
-
-    run.compile = lambda keys: loop.compile(trained.params, trained.model_state, check_keys(keys))
-    run.weights = (trained.params, trained.model_state)
-    run.num_steps = num_steps
-    run.policy_cfg = policy_cfg
-    run.reactive = reactive
-    return run
+    return ClosedLoop(loop=loop, weights=(trained.params, trained.model_state), num_steps=num_steps,
+                      policy_cfg=policy_cfg, reactive=reactive)
 
 
 def evaluate(task, trained, eval_cfg: EvalConfig, *, progress: Optional[Callable[[int, int], None]] = None) -> dict:

@@ -8,20 +8,11 @@ written to a temporary name in the target folder and moved into place with one `
 from __future__ import annotations
 
 import os
-import tempfile
 
 import numpy as np
 
+from foarjax.common.atomic_io import atomic_target, new_figure, save_figure_atomic
 from foarjax.common.checks import check_array
-
-
-def _atomic_target(path: str, suffix: str) -> str:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=suffix, dir=folder)
-    os.close(fd)
-    os.chmod(tmp, 0o644)  # mkstemp makes the file private; reports are meant to be shared
-    return tmp
 
 
 def _upscale(frames: np.ndarray, min_height: int) -> np.ndarray:
@@ -48,15 +39,14 @@ def write_video(path: str, frames, fps: float, *, min_height: int = 240) -> str:
         import imageio_ffmpeg  # noqa: F401  (the mp4 writer's backend)
     except ImportError:
         path = os.path.splitext(path)[0] + ".gif"
-        tmp = _atomic_target(path, ".gif")
-        imageio.mimsave(tmp, list(frames), duration=1.0 / fps, loop=0)
+        with atomic_target(path, ".gif") as tmp:
+            imageio.mimsave(tmp, list(frames), duration=1.0 / fps, loop=0)
     else:
-        tmp = _atomic_target(path, ".mp4")
-        with imageio.get_writer(tmp, fps=fps, codec="libx264", format="FFMPEG", macro_block_size=16,
-                                ffmpeg_log_level="error") as writer:
-            for frame in frames:
-                writer.append_data(frame)
-    os.replace(tmp, path)
+        with atomic_target(path, ".mp4") as tmp:
+            with imageio.get_writer(tmp, fps=fps, codec="libx264", format="FFMPEG", macro_block_size=16,
+                                    ffmpeg_log_level="error") as writer:
+                for frame in frames:
+                    writer.append_data(frame)
     return path
 
 
@@ -64,17 +54,12 @@ def plot_episode(path: str, trajectory: dict, episode: int, *, phi_threshold: fl
                  torque_threshold: float, control_dt: float = 0.1, title: str = "") -> str:
     """PNG of one episode over time: φ (used and predicted) with δ_φ, |F| with δ_f, |τ| with δ_τ, the
     executed target (world xyz m and width) and the task progress; inference steps marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     steps = np.asarray(trajectory["phi"]).shape[1]
     if not 0 <= episode < np.asarray(trajectory["phi"]).shape[0]:
         raise ValueError(f"episode {episode} out of range (have {np.asarray(trajectory['phi']).shape[0]})")
     time_s = np.arange(steps) * control_dt
     get = lambda name: np.asarray(trajectory[name])[episode]
-    fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
+    fig, axes = new_figure(5, 1, figsize=(9, 11), sharex=True)
     inferred = np.asarray(trajectory["inferred"])
     for ax in axes:
         for t in time_s[inferred]:
@@ -105,11 +90,7 @@ def plot_episode(path: str, trajectory: dict, episode: int, *, phi_threshold: fl
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    tmp = _atomic_target(path, ".png")
-    fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure_atomic(fig, path, dpi=100)
 
 
 def format_table(summary: dict, timing: dict | None = None) -> str:

@@ -335,8 +335,9 @@ def load_trained_policy(path: str, *, expected_policy: str | None = None) -> Tra
             raise ValueError(f"checkpoint {ckpt_dir} is from policy {policy_name!r}, expected {expected_policy!r}")
     policy = policy_lib.get(policy_name)
     task = config["task"].get("name")
-    if task not in sim.TASK_NAMES:
-        raise ValueError(f"checkpoint {ckpt_dir} is for unknown task {task!r}; known: {list(sim.TASK_NAMES)}")
+    if task not in sim.task_names():  # the built-in tasks and those added with sim.register_task
+        raise ValueError(f"checkpoint {ckpt_dir} is for unknown task {task!r}; known: {list(sim.task_names())}"
+                         " (a task of your own: sim.register_task it before loading)")
     policy_cfg = config_from_json(policy_lib.PolicyConfig, config["policy"])
     pipeline_cfg = config_from_json(PipelineConfig, config["pipeline"])
     norm_stats = check_norm_stats(config["norm_stats"])

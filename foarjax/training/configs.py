@@ -8,12 +8,17 @@ from a run folder to resume it.
 from __future__ import annotations
 
 import dataclasses
+import os
 
 from foarjax.common.config import apply_overrides
 from foarjax.data.pipeline import PipelineConfig
 from foarjax.policy import PolicyConfig, policy_preset
 from foarjax.runs import artifacts
 from foarjax.training.step import TrainConfig
+
+# Fills ``policy.point_encoder.kernel_map_search`` of a new run when the config leaves it None; the choice is
+# then written to the run's config.json like any field (the sparse encoder itself reads only its config).
+KERNEL_MAP_SEARCH_ENV = "FOARJAX_KERNEL_MAP_SEARCH"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +105,7 @@ def resolve_configs(run_cfg: RunConfig, overrides: list[str] | tuple[str, ...] =
     train_cfg = TrainConfig(total_steps=run_cfg.steps, warmup_steps=min(2000, max(1, run_cfg.steps // 10)),
                             seed=run_cfg.seed, **_preset_batch(run_cfg.preset))
     cfgs = RunConfigs(run=run_cfg, policy=policy_cfg, train=train_cfg, pipeline=default_pipeline(policy_cfg))
-    cfgs = apply_overrides(cfgs, list(overrides))
+    cfgs = _search_method_from_env(apply_overrides(cfgs, list(overrides)))
     if cfgs.policy.name != cfgs.run.policy:
         raise ValueError(f"policy.name={cfgs.policy.name!r} contradicts run.policy={cfgs.run.policy!r}; set "
                          "--policy instead")
@@ -109,6 +114,18 @@ def resolve_configs(run_cfg: RunConfig, overrides: list[str] | tuple[str, ...] =
         cfgs = dataclasses.replace(cfgs, policy=dataclasses.replace(cfgs.policy, state_dim=state_dim))
     check_pipeline_matches(cfgs.pipeline, cfgs.policy)
     return cfgs
+
+
+def _search_method_from_env(cfgs: RunConfigs) -> RunConfigs:
+    method = os.environ.get(KERNEL_MAP_SEARCH_ENV) or None
+    encoder = cfgs.policy.point_encoder
+    if method is None or encoder.kernel_map_search is not None:
+        return cfgs
+    try:
+        encoder = dataclasses.replace(encoder, kernel_map_search=method)
+    except ValueError as err:
+        raise ValueError(f"${KERNEL_MAP_SEARCH_ENV}: {err}") from None
+    return dataclasses.replace(cfgs, policy=dataclasses.replace(cfgs.policy, point_encoder=encoder))
 
 
 def resume_configs(run_dir: str, run_changes: dict | None = None,

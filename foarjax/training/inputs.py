@@ -23,7 +23,7 @@ def make_sampler_step(sampler, mesh, batch_size: int, data_key: jax.Array):
 
     The dataset stays an argument of the compiled program (not a constant baked into it).
     """
-    sample = sampler.sample.func  # the pipeline's jitted ``(data, key, batch_size) -> (batch, metrics)``
+    sample = sampler.sample_from  # the pipeline's jitted ``(data, key, batch_size) -> (batch, metrics)``
 
     def sample_batch(data, step):
         batch, _ = sample(data, jax.random.fold_in(data_key, step), batch_size)
@@ -31,7 +31,7 @@ def make_sampler_step(sampler, mesh, batch_size: int, data_key: jax.Array):
 
     step_fn = jax.jit(sample_batch, in_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
                       out_shardings=parallel.batch_sharded(mesh))
-    return step_fn, parallel.put_replicated(sampler.sample.args[0], mesh)
+    return step_fn, parallel.put_replicated(sampler.data, mesh)
 
 
 def schedule_on_mesh(train_cfg, mesh) -> jax.Array:

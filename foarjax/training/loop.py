@@ -58,9 +58,13 @@ def save_train_state(run_dir: str, state: TrainState, config: dict, keep: int) -
                            keep=keep, **trees)
 
 
-def restore_train_state(run_dir: str, like: TrainState) -> TrainState:
-    """The newest checkpoint of ``run_dir`` as a TrainState shaped like ``like``."""
-    ckpt = load_checkpoint(artifacts.run_paths(run_dir).checkpoints, like=_checkpoint_trees(like))
+def restore_train_state(run_dir: str, like: TrainState, policy_cfg=None) -> TrainState:
+    """The newest checkpoint of ``run_dir`` as a TrainState shaped like ``like``. With ``policy_cfg``, weights
+    of another network than the config's are one ValueError ("config says X, weights are Y")."""
+    checkpoints = artifacts.run_paths(run_dir).checkpoints
+    if policy_cfg is not None:
+        artifacts.check_weights_match_config(checkpoints, policy_cfg, like.params)
+    ckpt = load_checkpoint(checkpoints, like=_checkpoint_trees(like))
     return TrainState(params=ckpt.params, model_state=ckpt.state, opt_state=ckpt.opt_state,
                       ema_params=ckpt.extra["ema_params"], step=jnp.asarray(ckpt.step, like.step.dtype),
                       rng=ckpt.rng)
@@ -212,7 +216,7 @@ def initial_train_state(cfgs: RunConfigs, policy, run_dir: str, resume: bool, me
     if resume and list_checkpoints(paths.checkpoints):
         # Only the shapes of a fresh state are needed to check the checkpoint: nothing is initialized.
         like = jax.eval_shape(lambda: init_train_state(policy, cfgs.policy, cfgs.train))
-        state = restore_train_state(run_dir, like)
+        state = restore_train_state(run_dir, like, cfgs.policy)
         log(f"resuming {run_dir} from step {int(state.step)}")
     else:
         state = init_train_state_on_host(policy, cfgs.policy, cfgs.train)

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from foarjax.common.atomic_io import save_figure_atomic
+from foarjax.common.atomic_io import new_figure, save_figure_atomic
 from foarjax.policy import PolicyConfig
 
 
@@ -21,14 +21,9 @@ def read_metrics(path: str) -> list[dict]:
 
 def plot_losses(metrics_path: str, out_path: str) -> None:
     """PNG of loss, action loss and BCE (log scale) and the learning rate over steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     rows = read_metrics(metrics_path)
     steps = [r["step"] for r in rows]
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = new_figure(figsize=(7, 4))
     for key in ("loss", "action_loss", "bce"):
         if rows and key in rows[0] and any(r[key] > 0 for r in rows):
             ax.plot(steps, [r[key] for r in rows], label=key)

@@ -146,11 +146,10 @@ def test_submanifold_conv_matches_dense(cloud_and_hierarchy, level):
 
 
 @pytest.mark.parametrize("method", ["scan", "scan_unrolled", "sort", "bisect_flat", None])
-def test_neighbour_map_same_for_every_search_method(cloud_and_hierarchy, method, monkeypatch):
+def test_neighbour_map_same_for_every_search_method(cloud_and_hierarchy, method):
     """Each search method gives the map a dictionary of the active coordinates gives."""
     _, hier, _ = cloud_and_hierarchy
     sites, stride = hier.levels[1], 2
-    monkeypatch.delenv(kernel_map.SEARCH_METHOD_ENV, raising=False)
     assert kernel_map.search_method(method) == (method or "scan")  # the CPU's choice
     got = np.asarray(jax.jit(lambda s: neighbour_map(s, s, 3, stride, method=method))(sites))
     offsets = kernel_map.kernel_offsets(3) * stride
@@ -188,23 +187,17 @@ def test_unknown_search_method_is_named():
         SparseEncoderConfig(kernel_map_search="binary")
 
 
-def test_search_method_from_config_then_environment(monkeypatch):
-    """The config's method wins; the environment variable picks it when the config leaves it None."""
-    assert not hasattr(kernel_map, "SEARCH_METHOD")  # no module global for a trace to read
-    monkeypatch.setenv(kernel_map.SEARCH_METHOD_ENV, "bisect_flat")
-    assert kernel_map.search_method(None) == "bisect_flat"
+def test_search_method_from_config_then_backend(monkeypatch):
+    """The config's method wins, else the backend's; no environment or module global reaches a trace."""
+    assert not hasattr(kernel_map, "SEARCH_METHOD")
+    monkeypatch.setenv("FOARJAX_KERNEL_MAP_SEARCH", "bisect_flat")  # read by the trainer's configs only
+    assert kernel_map.search_method(None) == "scan"  # the CPU's choice
     assert kernel_map.search_method("sort") == "sort"
-    monkeypatch.setenv(kernel_map.SEARCH_METHOD_ENV, "")
-    assert kernel_map.search_method() == "scan"  # empty: the backend's choice (CPU)
-    monkeypatch.setenv(kernel_map.SEARCH_METHOD_ENV, "bsearch")
-    with pytest.raises(ValueError, match=f"'bsearch' .from {kernel_map.SEARCH_METHOD_ENV}"):
-        kernel_map.search_method()
 
 
-def test_encoder_config_chooses_the_search_method(cloud_and_hierarchy, monkeypatch):
+def test_encoder_config_chooses_the_search_method(cloud_and_hierarchy):
     """``kernel_map_search`` reaches every kernel map of the hierarchy: "scan" searches in loops (a
     ``scan`` or ``while`` primitive), the unrolled "bisect_flat" in none; both give the same maps."""
-    monkeypatch.delenv(kernel_map.SEARCH_METHOD_ENV, raising=False)
     cfg, hier, _ = cloud_and_hierarchy
     voxels, num_voxels = hier.levels[0], hier.num_sites[0]  # the stride-1 level is the voxelization's
     hierarchies, loops = {}, {}

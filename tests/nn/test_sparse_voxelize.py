@@ -120,8 +120,7 @@ def test_out_of_range_points_are_dropped_and_counted():
     assert int(sites.valid.sum()) == 2 and int(stats.num_out_of_range[0]) == 2
 
 
-def test_matches_open3d_voxel_grid():
-    o3d = pytest.importorskip("open3d", exc_type=ImportError)  # also when libusb-1.0 is missing
+def test_matches_open3d_voxel_grid(o3d):
     rng = np.random.default_rng(4)
     voxel = 0.005
     xyz = cloud(rng, 1, 400, 20, voxel)[0]

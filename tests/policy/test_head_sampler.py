@@ -30,7 +30,9 @@ def test_sampler_matches_the_plain_chain_and_does_not_depend_on_unroll():
     sample = jax.jit(sample_actions, static_argnums=1)
     got = np.asarray(sample(params, CFG, cond, key))
     assert got.shape == (3, CFG.action_horizon, CFG.action_dim)
-    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    # two float32 programs of the same 20-step chain: their roundings differ by up to ~1.5e-5 (more with the
+    # suite's cheaper LLVM optimization level, tests/conftest.py), far below any effect of a wrong step
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=2e-5)
     assert np.all(np.abs(got) <= CFG.diffusion.clip_sample)
     unrolled = dataclasses.replace(CFG, diffusion=dataclasses.replace(CFG.diffusion, sampler_unroll=4))
     np.testing.assert_allclose(np.asarray(sample(params, unrolled, cond, key)), got, rtol=1e-4, atol=2e-5)

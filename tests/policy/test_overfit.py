@@ -10,6 +10,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from foarjax import policy as policy_lib
 from foarjax.policy.synthetic import synthetic_batch
@@ -18,6 +19,7 @@ from foarjax.training.step import TrainConfig, init_train_state, make_train_step
 STEPS = 2000
 
 
+@pytest.mark.slow  # 2 000 train steps of the tiny FoAR (~3 min on a 2-core CPU)
 def test_overfit_fixed_batch_and_sample_near_target():
     name = "foar_3dcls"
     cfg = dataclasses.replace(policy_lib.policy_preset("tiny", name), head_down_dims=(64, 128),

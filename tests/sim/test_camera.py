@@ -125,7 +125,8 @@ def test_depth_matches_mujoco_c_and_points_lie_on_surfaces(scene):
     np.testing.assert_allclose(np.asarray(hits.depth)[agree], ref_depth[agree], atol=1e-4)
     # Back-projected points lie on the geom they hit: the analytic signed distance is ~0.
     points, valid = pinhole.depth_to_points(hits.depth, pinhole.camera_intrinsics(cfg))
-    world = np.asarray(pinhole.points_camera_to_world(points, pinhole.camera_to_world(cfg)), np.float64)
+    pose = np.asarray(pinhole.camera_to_world(cfg), np.float64)
+    world = np.asarray(points, np.float64) @ pose[:3, :3].T + pose[:3, 3]
     flat_ids = ids.reshape(-1)
     for g in np.unique(flat_ids[np.asarray(valid)]):
         local = (world[flat_ids == g] - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)
@@ -159,12 +160,20 @@ def test_matches_mjx_ray(scene):
     np.testing.assert_allclose(np.asarray(hits.distance)[hit], np.asarray(ref_dist)[hit], atol=1e-4)
 
 
+def project_points(points_world, intrinsics, cam_to_world):
+    """float64 pinhole projection: world points (N, 3) -> (pixel (u, v) (N, 2), camera-frame depth (N,))."""
+    cam = (points_world - cam_to_world[:3, 3]) @ cam_to_world[:3, :3]
+    z = cam[:, 2]
+    return (cam[:, :2] / z[:, None]) @ intrinsics[:2, :2].T + intrinsics[:2, 2], z
+
+
 def test_projection_lands_on_the_pixel_whose_ray_hits(scene):
     m, d, mx, dx, cfg = scene
     hits = cast_camera_rays(mx, dx, cfg)
     valid = np.asarray(hits.depth) > 0
-    uv, z = pinhole.project_points(hits.points_world.reshape(-1, 3), pinhole.camera_intrinsics(cfg),
-                               pinhole.camera_to_world(cfg))
+    uv, z = project_points(np.asarray(hits.points_world, np.float64).reshape(-1, 3),
+                           np.asarray(pinhole.camera_intrinsics(cfg), np.float64),
+                           np.asarray(pinhole.camera_to_world(cfg), np.float64))
     v, u = np.meshgrid(np.arange(HEIGHT), np.arange(WIDTH), indexing="ij")
     np.testing.assert_allclose(np.asarray(uv).reshape(HEIGHT, WIDTH, 2)[valid],
                                np.stack([u, v], -1)[valid], atol=2e-3)
@@ -232,8 +241,7 @@ def test_depth_noise_statistics():
     assert float(jnp.max(far)) == 0.0
 
 
-def test_depth_to_points_against_open3d():
-    o3d = pytest.importorskip("open3d", exc_type=ImportError)  # also when libusb-1.0 is missing
+def test_depth_to_points_against_open3d(o3d):
     rng = np.random.default_rng(2)
     depth = rng.uniform(0.3, 1.2, (HEIGHT, WIDTH)).astype(np.float32)
     depth[rng.random((HEIGHT, WIDTH)) < 0.2] = 0.0

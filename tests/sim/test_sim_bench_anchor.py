@@ -6,6 +6,7 @@ from pathlib import Path
 import jax
 import mujoco
 import numpy as np
+import pytest
 
 import foarjax.sim as sim
 
@@ -19,6 +20,7 @@ def _bench():
     return module
 
 
+@pytest.mark.slow  # the simulator benchmark's anchor (~1 min on a 2-core CPU)
 def test_c_anchor_copies_a_contact_phase_state_and_holds_it():
     """90 expert steps into wipe the tool is welded and the pad presses the board; MuJoCo C's copy has the
     same weld switch and about MJX's contacts, and holding its setpoints for 1 s keeps the tool in hand."""

@@ -157,3 +157,20 @@ def test_disturbance_names_have_one_source():
         wipe.disturbance_name("wind")
     with pytest.raises(ValueError, match="WipeConfig.disturbance: unknown 'wind'"):
         sim.make("wipe_general", disturbance="wind")
+
+
+def test_the_commands_and_the_evaluation_read_the_same_disturbance_names():
+    import typing
+
+    from foarjax import demos, rollout
+    from foarjax.collect import DemoRequest
+    from foarjax.common.disturbances import DISTURBANCE_CHOICES, DISTURBANCES
+    from foarjax.evaluation.closed_loop import EvalConfig
+
+    assert typing.get_args(typing.get_type_hints(EvalConfig)["disturbance"]) == DISTURBANCES
+    assert rollout.parse_args(["--ckpt", "run", "--disturbance", "both"]).disturbance == "rewrite+move"
+    for name in DISTURBANCE_CHOICES:
+        assert demos.parse_args(["--task", "wipe_general", "--disturbance", name]).disturbance == name
+        DemoRequest(task="wipe_general", disturbance=name).checked()  # accepted
+    with pytest.raises(ValueError, match="unknown disturbance 'wind'; choose one of none, rewrite, move"):
+        DemoRequest(task="wipe_general", disturbance="wind").checked()

@@ -13,7 +13,6 @@ weight reshapes to a (k, k, k, C_in, C_out) DHWIO kernel with spatial axes (x, y
 from __future__ import annotations
 
 import itertools
-import os
 
 import jax
 import jax.numpy as jnp
@@ -36,19 +35,18 @@ from foarjax.nn.sparse.sites import SENTINEL_KEY, SparseSites, encode_keys
 #   FoAR ``small`` train step at batch 64 on one NVIDIA H100 took 24.1 ms with it against 26.8 ms with
 #   "scan", but compiled in 88.6 s against 44.8 s (docs/performance.md). Short runs may prefer "scan".
 SEARCH_METHODS = ("bisect_flat", "scan", "scan_unrolled", "sort", "compare_all")
-SEARCH_METHOD_ENV = "FOARJAX_KERNEL_MAP_SEARCH"  # the process's default when the config leaves it None
 
 
 def search_method(method: str | None = None) -> str:
-    """The kernel maps' search method: ``method`` (a config's ``kernel_map_search``), else the environment
-    variable ``FOARJAX_KERNEL_MAP_SEARCH``, else by backend ("scan" on CPU, "bisect_flat" elsewhere).
-    Resolved when a function is traced: the method is part of the config a jitted function is keyed on."""
-    source = "the config's kernel_map_search" if method is not None else SEARCH_METHOD_ENV
-    method = method if method is not None else os.environ.get(SEARCH_METHOD_ENV) or None
+    """The kernel maps' search method: ``method`` (a config's ``kernel_map_search``), else by backend ("scan"
+    on CPU, "bisect_flat" elsewhere). Nothing but the config and the backend decides it: the method is part
+    of the config a jitted function is keyed on (the trainer fills the field from
+    ``$FOARJAX_KERNEL_MAP_SEARCH`` when it builds a run's config, ``foarjax.training.configs``)."""
     if method is None:
         return "scan" if jax.default_backend() == "cpu" else "bisect_flat"
     if method not in SEARCH_METHODS:
-        raise ValueError(f"unknown kernel-map search method {method!r} (from {source}); expected one of {SEARCH_METHODS}")
+        raise ValueError(f"unknown kernel-map search method {method!r} (from the config's kernel_map_search); "
+                         f"expected one of {SEARCH_METHODS}")
     return method
 
 

@@ -42,24 +42,10 @@ from foarjax.sim.scene import CONTROL_DT, SceneParts
 from foarjax.sim.tasks.base import (State, Task, hold_if_stopped, latch_protective_stop, pair_normal_force,
                                     pool_cells, protective_stop_fields)
 from foarjax.sim.tasks.registry import replace_config
+from foarjax.common.disturbances import DISTURBANCE_ALIASES, DISTURBANCES, disturbance_name  # noqa: F401
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
-
-# The disturbances of wipe_general (``WipeConfig.disturbance``): the one list the commands and the evaluation
-# read; "both" is the command line's short name of "rewrite+move".
-DISTURBANCES = ("none", "rewrite", "move", "rewrite+move")
-DISTURBANCE_ALIASES = {"both": "rewrite+move"}
-
-
-def disturbance_name(text: str) -> str:
-    """The ``WipeConfig.disturbance`` that ``text`` names (one of ``DISTURBANCES`` or an alias such as "both");
-    ValueError listing the choices otherwise."""
-    name = DISTURBANCE_ALIASES.get(text, text)
-    if name not in DISTURBANCES:
-        choices = ", ".join(DISTURBANCES + tuple(DISTURBANCE_ALIASES))
-        raise ValueError(f"unknown disturbance {text!r}; choose one of {choices}")
-    return name
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,7 +56,7 @@ class WipeConfig:
     ft: FTSensorConfig = FTSensorConfig()
     camera: CameraConfig = CameraConfig()
     general: bool = False  # wipe_general: random board tilt and height
-    disturbance: Literal["none", "rewrite", "move", "rewrite+move"] = "none"
+    disturbance: Literal[DISTURBANCES] = "none"
     # the disturbance fires at the first control step that starts with at least this fraction of the ink
     # erased (the paper's "after robot wiping"; 0.95 = the board counts as fully wiped); set above 1 to
     # disturb at ``disturb_time_s`` only
