@@ -6,6 +6,8 @@
 #
 #   bash experiments/state_study.sh demos:wipe train:wipe:foar train:wipe:rise eval:wipe:foar::1000 eval:wipe:rise::1000
 #   bash experiments/state_study.sh train:wipe:force_token eval:wipe:force_token eval:wipe:foar:off curve:wipe:foar
+#   TRAIN_ARGS=--train.batch_size=256 bash experiments/state_study.sh bench:wipe:foar bench:wipe:rise steps:wipe:120 \
+#       train:wipe:foar train:wipe:rise eval:wipe:foar::1000 eval:wipe:rise::1000      # one GPU job, equal steps
 #
 # stages: demos:T (50 demos of task T without rendering, seeds 0-49, into data/T-state)
 #   | train:T:P[:N] (policy P, preset state, N steps (default STEPS), EMA, a checkpoint every 1000 steps,
@@ -16,6 +18,8 @@
 #   | export:T:P (python -m foarjax.export into exports/T/P-state, packed as export_T_P.tgz, cut into parts
 #     export_T_P.tgz.NN of 15 MB when larger: `cat export_T_P.tgz.* | tar xz` joins them)
 #   | bench:T:P[:B] (experiments/bench/policy.py, preset state, train batch B (default 256), into $R/bench_T_P.json)
+#   | steps:T:S[:B] (sets STEPS for the later stages: the step count that the slower of the benched policies
+#     (bench:T:P, batch B, default 256) trains in S seconds, in thousands, 2 000 to 20 000; equal steps for all)
 # env: RESULTS, PACK, LIMIT (s, the job's budget, default 600), STEPS (default 6000), TL (train time limit, s,
 #   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes),
 #   TRAIN_ARGS (more train flags, e.g. "--train.batch_size=256 --policy.head_down_dims=(128,256)").
@@ -68,6 +72,15 @@ for st in "$@"; do
       python3 experiments/bench/policy.py --policy "$p" --preset state --state-task "$t" --batch "${x:-256}" \
         --sample-repeats 50 --out "$R/bench_${t}_$p.json" > "$R/bench_$t-$p.log" 2>&1
       log "bench rc=$?"; tail -8 "$R/bench_$t-$p.log" ;;
+    steps)
+      STEPS=$(python3 - "$R" "$t" "$p" "${x:-256}" <<'PY'
+import glob, json, sys
+results, task, seconds, batch = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+rates = [json.load(open(f))["train"]["samples_per_s"] for f in glob.glob(f"{results}/bench_{task}_*.json")]
+print(max(2000, min(20000, int(min(rates) * seconds / batch) // 1000 * 1000)) if rates else 6000)
+PY
+)
+      export STEPS; log "STEPS=$STEPS (from $(ls "$R"/bench_"$t"_*.json 2>/dev/null | wc -l) bench files, $p s)" ;;
     *) log "unknown stage $st" ;;
   esac
   pack
