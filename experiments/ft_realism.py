@@ -13,12 +13,12 @@ import argparse
 import dataclasses
 import json
 import os
-import tempfile
 
 import foarjax  # noqa: F401  (sets the MJX CPU XLA flags before jax is imported)
 import jax.numpy as jnp
 import numpy as np
 
+from foarjax.common.atomic_io import save_figure_atomic, write_json_atomic
 from foarjax.data.labels import contact_mask, frame_ft_indices, static_load
 from foarjax.data.pipeline import PipelineConfig, contact_labels
 from foarjax.sim import make
@@ -129,10 +129,7 @@ def main():
     fig.suptitle(f"wipe expert, seed {args.seed}: raw wrist F/T (bias + noise + load), score "
                  f"{float(episode['score'][0]):.2f}")
     fig.tight_layout()
-    folder = os.path.dirname(os.path.abspath(args.out))
-    with tempfile.NamedTemporaryFile(dir=folder, delete=False, suffix=".png") as f:
-        fig.savefig(f, dpi=120)
-    os.replace(f.name, args.out)
+    save_figure_atomic(fig, args.out, dpi=120)
 
     stats = {"seed": args.seed, "length": length, "score": float(episode["score"][0]),
              "contact_label_fraction": float(labels.mean()), "labels_tared": bool(tare),
@@ -141,9 +138,7 @@ def main():
                  [(np.asarray(episode["ft"][i, :n * FT_PER_CONTROL], np.float64),
                    np.asarray(episode["ft_time"][i, :n * FT_PER_CONTROL]), np.asarray(episode["phase"][i, :n]))
                   for i, n in enumerate(lengths)], tare_s=tare_s, thresholds=thresholds)}
-    with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, suffix=".json") as f:
-        json.dump(stats, f, indent=2)
-    os.replace(f.name, os.path.splitext(args.out)[0] + ".json")
+    write_json_atomic(os.path.splitext(args.out)[0] + ".json", stats, indent=2)
     print(json.dumps(stats, indent=2))
 
 

@@ -21,6 +21,7 @@ import sys
 import time
 
 from foarjax import _xla_env
+from foarjax.common.atomic_io import save_figure_atomic
 
 
 def checkpoint_steps(run_dir: str, wanted: list[int] | None) -> list[tuple[int, str]]:
@@ -101,12 +102,7 @@ def plot_curves(path: str, curves: list[dict], metric: str = "score") -> str:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    root, ext = os.path.splitext(path)
-    tmp = f"{root}.partial{ext}"
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure_atomic(fig, path, dpi=120)
 
 
 def format_table(curves: list[dict]) -> str:

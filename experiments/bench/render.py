@@ -11,10 +11,7 @@ primitives, what a task camera's static geom list holds) at the camera config's 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import platform
-import tempfile
 import time
 
 import foarjax  # noqa: F401  (sets the MJX CPU XLA flags before jax is imported)
@@ -23,6 +20,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
+from foarjax.common.atomic_io import write_json_atomic
 from foarjax.sim.camera import CameraConfig, renderable_geom_ids, render_rgbd
 
 STAND_IN = """<mujoco><asset><material name="m" rgba="0.8 0.8 0.8 1"/></asset>
@@ -82,10 +80,7 @@ def main():
         result = {"device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
                   "jax": jax.__version__, "host": platform.processor() or platform.machine(),
                   "height": args.height, "width": args.width, "rows": rows}
-        folder = os.path.dirname(os.path.abspath(args.out))
-        with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, suffix=".tmp") as f:
-            json.dump(result, f, indent=2)
-        os.replace(f.name, args.out)
+        write_json_atomic(args.out, result, indent=2)
 
 
 if __name__ == "__main__":

@@ -15,8 +15,6 @@ Prints a table; writes JSON (timings, efficiencies, loss curves and their larges
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import sys
 import time
@@ -27,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from foarjax import policy as policy_lib
+from foarjax.common.atomic_io import write_json_atomic
 
 from foarjax.training import parallel
 from foarjax.policy.config import policy_preset
@@ -123,10 +122,7 @@ def main() -> None:
     if skipped:
         print(f"skipped device counts (host has {available}): {skipped}")
     if args.out:
-        tmp = f"{args.out}.tmp-{os.getpid()}"
-        with open(tmp, "w") as f:
-            json.dump(result, f, indent=1)
-        os.replace(tmp, args.out)
+        write_json_atomic(args.out, result)
 
 
 if __name__ == "__main__":
