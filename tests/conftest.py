@@ -38,6 +38,18 @@ os.environ["FOARJAX_CACHE_DIR"] = _CACHE_DIR  # the CLIs and test subprocesses u
 enable_compilation_cache(_CACHE_DIR)
 
 
+@pytest.fixture(scope="module")
+def short_wipe_demos(tmp_path_factory):
+    """Two short wipe demos without rendering, once per test file (the same program in every file that
+    asks, so the compilation cache serves the later ones)."""
+    from foarjax.demos import main as demos_main
+
+    path = str(tmp_path_factory.mktemp("short_wipe") / "data")
+    assert demos_main(["--task", "wipe", "--num", "2", "--max-steps", "6", "--no-render", "--no-preview",
+                       "--seed", "5", "--out", path, "--quiet"]) == 0
+    return path
+
+
 @pytest.fixture
 def o3d():
     """open3d, or a skip that says why it cannot be used: not installed, or installed without its system

@@ -13,7 +13,6 @@ import pytest
 
 from foarjax.runs.checkpoint import list_checkpoints
 from foarjax.common.interrupts import Interrupted, StopRequests, exit_code, raise_on_signals
-from foarjax.demos import main as demos_main
 
 
 def test_stop_requests_records_then_stops_at_once():
@@ -36,12 +35,8 @@ def test_raise_on_signals_raises_where_the_program_is():
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    """Two short wipe demos without rendering (the program tests/test_state_end_to_end.py compiles too)."""
-    path = str(tmp_path_factory.mktemp("interrupt") / "data")
-    assert demos_main(["--task", "wipe", "--num", "2", "--max-steps", "6", "--no-render", "--no-preview",
-                       "--seed", "5", "--out", path, "--quiet"]) == 0
-    return path
+def dataset(short_wipe_demos):
+    return short_wipe_demos
 
 
 def _start(args, cwd):

@@ -9,7 +9,6 @@ import pytest
 
 from foarjax import openloop, rollout, train
 from foarjax.common.atomic_io import folder_bytes
-from foarjax.demos import main as demos_main
 from foarjax.runs import artifacts
 from foarjax.runs.checkpoint import list_checkpoints, load_checkpoint
 
@@ -28,12 +27,8 @@ def test_the_note_is_two_lines_for_short_runs_only_and_names_docs_that_exist():
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    """Two short wipe demos without rendering (the program tests/test_interrupts.py compiles too)."""
-    path = str(tmp_path_factory.mktemp("short") / "data")
-    assert demos_main(["--task", "wipe", "--num", "2", "--max-steps", "6", "--no-render", "--no-preview",
-                       "--seed", "5", "--out", path, "--quiet"]) == 0
-    return path
+def dataset(short_wipe_demos):
+    return short_wipe_demos
 
 
 def test_a_short_cli_run_keeps_one_checkpoint_and_says_it_is_a_smoke_test(dataset, tmp_path, capsys):
