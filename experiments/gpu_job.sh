@@ -9,6 +9,12 @@
 #   bash experiments/gpu_job.sh bench_policy_b240 bench_sim
 #
 # stages: demos | train:P[:N|auto][:aug|:noaug] | eval:R[:on|off|phi1|detect] (rollout --reactive) | openloop:R | bench_policy_b240 | bench_sim | sim_contact
+#   | continue:P[:N] (one segment of a run that moves between machines, runs/wipe-P-$PRESET: its state comes in from
+#     $CARRY_IN (default carry/) as wipe-P-$PRESET.tgz or .tgz.NN parts, or it starts with N steps (default
+#     20 000); trains for TL (default: what LIMIT leaves less EVAL_RESERVE, 240 s), evaluates the newest
+#     checkpoint on EPS episodes (seed EVAL_SEED), adds a row to the run's ledger.jsonl (experiments/run_ledger.py)
+#     and writes the state (newest checkpoint, config, metrics, ledger) to $STATE_OUT (default $R/state) in
+#     parts of 15 MB. PRESET (compact), OBS (the preset's; "state" renders nothing), DATA (data/wipe), VIDEOS (0).)
 #   | loop_rate[:P] (experiments/bench/train_loop_rate.py on data/wipe: sampler, step and wait patterns apart)
 #   | probe[:P[:steps[:scenes]]] (experiments/localization_probe.py, batch 64; scenes 0 = fresh draws)
 #   (P a policy, R a run name: P, P-aug or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
@@ -23,9 +29,7 @@ for st in "$@"; do
   IFS=: read -r kind a b c <<< "$st"
   case $kind in
     demos)
-      if [ -f data/wipe/meta.json ]; then log "demos exist, reused"; else
-        python3 -m foarjax.demos --task wipe --num 50 --batch 50 --seed 0 --out data/wipe --quiet > "$R/demos.log" 2>&1
-        log "demos rc=$?"; tail -25 "$R/demos.log"; fi
+      make_demos data/wipe wipe
       cp data/wipe/demos_summary.json "$R/" 2>/dev/null ;;
     train)
       P=$a; N=${b:-auto}; extra=""; name=wipe-$P
@@ -80,6 +84,37 @@ for st in "$@"; do
       timeout $(( $(left) - 10 )) python3 experiments/localization_probe.py --policy "$P" --preset small --steps "$N" \
         --batch 64 --scenes "$S" --eval-every 500 --out "$R/probe_${P}_$S" > "$R/probe_${P}_$S.log" 2>&1
       log "probe rc=$?"; tail -12 "$R/probe_${P}_$S.log" ;;
+    continue)
+      # one segment of a run that moves between machines: bring its state in from $CARRY_IN, train until
+      # the time limit, evaluate the newest checkpoint, add a ledger row, write the state out in 15 MB parts
+      P=$a; pre=${PRESET:-compact}; name=wipe-$P-$pre${OBS:+-$OBS}; run=runs/$name; data=${DATA:-data/wipe}
+      cin=${CARRY_IN:-carry}; sout=${STATE_OUT:-$R/state}
+      if [ ! -d "$run/checkpoints" ] && ls "$cin/$name.tgz"* > /dev/null 2>&1; then
+        mkdir -p runs && cat "$cin/$name.tgz"* | tar xzf - -C runs && log "state of $name brought in from $cin"; fi
+      if [ "${OBS:-}" = state ]; then make_demos "$data" wipe --no-render; else make_demos "$data" wipe; fi
+      from=$(python3 "$(dirname "$0")/run_ledger.py" step "$run"); t_seg=$(date +%s)
+      tl=${TL:-$(( $(left) - ${EVAL_RESERVE:-240} ))}
+      if [ "$from" -gt 0 ]; then
+        python3 -m foarjax.train --out "$run" --resume --time-limit "$tl" --log-every 50 --quiet >> "$R/train_$name.log" 2>&1
+      else
+        python3 -m foarjax.train --task wipe --policy "$P" --preset "$pre" ${OBS:+--obs "$OBS"} --steps "${b:-20000}" \
+          --data "$data" --out "$run" --train.ema=True --ckpt-every 500 --log-every 50 --time-limit "$tl" --seed 0 \
+          --quiet ${TRAIN_ARGS:-} > "$R/train_$name.log" 2>&1
+      fi
+      log "train from step $from rc=$?"; tail -8 "$R/train_$name.log"
+      to=$(python3 "$(dirname "$0")/run_ledger.py" step "$run"); ev=$run/eval-$to
+      if [ ! -f "$ev/metrics.json" ]; then
+        python3 -m foarjax.rollout --ckpt "$run" --episodes "${EPS:-200}" --batch "${EPS:-200}" --videos "${VIDEOS:-0}" \
+          --seed "${EVAL_SEED:-0}" --out "$ev" --quiet ${EVAL_ARGS:-} > "$R/eval_$name.log" 2>&1
+        log "eval of step $to rc=$?"; tail -12 "$R/eval_$name.log"; fi
+      python3 "$(dirname "$0")/run_ledger.py" append "$run" --from-step "$from" --wall $(( $(date +%s) - t_seg )) \
+        --device "$R/device.txt" --eval "$ev/metrics.json" > /dev/null
+      mkdir -p "$R/$name" && cp "$ev/metrics.json" "$R/$name/eval-$to.json" 2>/dev/null
+      python3 "$(dirname "$0")/run_ledger.py" table "$run" --out "$R/$name/ledger.md"
+      mkdir -p "$sout" && rm -f "$sout/$name.tgz"*
+      tar czf "$sout/$name.tgz" -C runs "$name/config.json" "$name/metrics.jsonl" "$name/ledger.jsonl" \
+        "$name/checkpoints/ckpt_$to" && split_parts "$sout/$name.tgz"
+      log "state of $name at step $to written to $sout: $(ls "$sout" | grep -c "^$name.tgz") file(s)" ;;
     *) log "unknown stage $st" ;;
   esac
   pack

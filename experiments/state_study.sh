@@ -30,11 +30,7 @@ for st in "$@"; do
   IFS=: read -r kind t p x y <<< "$st"
   run=runs/$t-$p-state
   case $kind in
-    demos)
-      if [ -f "data/$t-state/meta.json" ]; then log "demos exist, reused"; else
-        python3 -m foarjax.demos --task "$t" --num 50 --batch 50 --seed 0 --no-render --out "data/$t-state" --quiet \
-          > "$R/demos_$t.log" 2>&1
-        log "demos rc=$?"; tail -22 "$R/demos_$t.log"; fi ;;
+    demos) make_demos "data/$t-state" "$t" --no-render ;;
     train)
       if [ -d "$run/checkpoints" ] && [ "${RESUME:-0}" = 1 ]; then
         python3 -m foarjax.train --out "$run" --resume --time-limit "${TL:-240}" --quiet >> "$R/train_$t-$p.log" 2>&1
@@ -66,8 +62,7 @@ for st in "$@"; do
       python3 -m foarjax.export --ckpt "$run" --out "exports/$t/$p-state" > "$R/export_$t-$p.log" 2>&1
       log "export rc=$?"; tail -3 "$R/export_$t-$p.log"
       tar czf "export_${t}_$p.tgz" -C exports "$t/$p-state"
-      if [ "$(stat -c %s "export_${t}_$p.tgz")" -gt 15000000 ]; then
-        split -b 15000000 -d "export_${t}_$p.tgz" "export_${t}_$p.tgz." && rm "export_${t}_$p.tgz"; fi ;;
+      split_parts "export_${t}_$p.tgz" ;;
     bench)
       python3 experiments/bench/policy.py --policy "$p" --preset state --state-task "$t" --batch "${x:-256}" \
         --sample-repeats 50 --out "$R/bench_${t}_$p.json" > "$R/bench_$t-$p.log" 2>&1

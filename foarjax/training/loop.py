@@ -39,7 +39,8 @@ from foarjax.training.inputs import make_loop_functions, schedule_on_mesh
 from foarjax.training.report import (check_empty_clouds, check_sparse_capacity, plot_losses, read_metrics,  # noqa: F401
                                      schedule_forecast_note, sparse_overflow_summary, summary_table,
                                      tally_sparse_overflow)
-from foarjax.training.step import TrainConfig, TrainState, init_train_state, init_train_state_on_host
+from foarjax.training.step import (TrainConfig, TrainState, flat_layout, init_train_state, init_train_state_on_host,
+                                  is_flat, tree_layout)
 
 
 def default_run_dir(run_cfg: RunConfig, root: str = artifacts.DEFAULT_ROOT) -> str:
@@ -48,6 +49,7 @@ def default_run_dir(run_cfg: RunConfig, root: str = artifacts.DEFAULT_ROOT) -> s
 
 
 def _checkpoint_trees(state: TrainState) -> dict:
+    state = tree_layout(state)  # checkpoints hold trees, whatever the layout in memory
     return dict(params=state.params, state=state.model_state, opt_state=state.opt_state, rng=state.rng,
                 extra={"ema_params": state.ema_params})
 
@@ -60,14 +62,17 @@ def save_train_state(run_dir: str, state: TrainState, config: dict, keep: int) -
 
 def restore_train_state(run_dir: str, like: TrainState, policy_cfg=None) -> TrainState:
     """The newest checkpoint of ``run_dir`` as a TrainState shaped like ``like``. With ``policy_cfg``, weights
-    of another network than the config's are one ValueError ("config says X, weights are Y")."""
+    of another network than the config's are one ValueError ("config says X, weights are Y"). The state
+    comes in ``like``'s layout (flat or trees)."""
     checkpoints = artifacts.run_paths(run_dir).checkpoints
+    tree_like = jax.eval_shape(tree_layout, like) if is_flat(like) else like
     if policy_cfg is not None:
-        artifacts.check_weights_match_config(checkpoints, policy_cfg, like.params)
-    ckpt = load_checkpoint(checkpoints, like=_checkpoint_trees(like))
-    return TrainState(params=ckpt.params, model_state=ckpt.state, opt_state=ckpt.opt_state,
-                      ema_params=ckpt.extra["ema_params"], step=jnp.asarray(ckpt.step, like.step.dtype),
-                      rng=ckpt.rng)
+        artifacts.check_weights_match_config(checkpoints, policy_cfg, tree_like.params)
+    ckpt = load_checkpoint(checkpoints, like=_checkpoint_trees(tree_like))
+    state = TrainState(params=ckpt.params, model_state=ckpt.state, opt_state=ckpt.opt_state,
+                       ema_params=ckpt.extra["ema_params"], step=jnp.asarray(ckpt.step, like.step.dtype),
+                       rng=ckpt.rng)
+    return flat_layout(state) if is_flat(like) else state
 
 
 def _truncate_metrics(path: str, last_step: int) -> None:

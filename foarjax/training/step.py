@@ -18,6 +18,7 @@ import jax.numpy as jnp
 
 from foarjax.nn.sparse import overflowing_levels
 from foarjax.training import optim
+from foarjax.training.flat import FlatTree, as_tree
 from foarjax.policy import Policy, PolicyConfig, required_obs_keys
 from foarjax.policy.core import on_host
 
@@ -25,7 +26,11 @@ from foarjax.policy.core import on_host
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Optimizer and schedule (the authors' values by default). ``clip_grad_norm`` None = no clipping;
-    ``ema`` keeps Diffusion Policy's power-schedule EMA of the params (power 0.75, max 0.9999)."""
+    ``ema`` keeps Diffusion Policy's power-schedule EMA of the params (power 0.75, max 0.9999).
+    ``flat_update``: the state keeps params, AdamW moments and EMA as flat buffers (``training.flat``), so
+    clipping, AdamW and EMA are a few kernels instead of ~10 per parameter array; checkpoints store trees
+    either way. The same values as the tree layout, except the gradient norm: one float32 sum over the
+    buffer instead of a sum of per-array sums (rounding; it scales the update only where clipping acts)."""
 
     lr: float = 3e-4
     beta1: float = 0.95
@@ -40,6 +45,7 @@ class TrainConfig:
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999
     seed: int = 233
+    flat_update: bool = False
 
     def __post_init__(self):
         if self.lr <= 0 or self.total_steps < 1 or self.batch_size < 1 or self.warmup_steps < 0:
@@ -50,7 +56,9 @@ class TrainConfig:
 
 class TrainState(NamedTuple):
     """params (float32 dict), model_state (BatchNorm stats), opt_state (AdamWState), ema_params (like
-    params, or None without EMA), step (int32 scalar, optimizer steps done), rng (PRNG key)."""
+    params, or None without EMA), step (int32 scalar, optimizer steps done), rng (PRNG key). With
+    ``TrainConfig.flat_update`` params, the moments and ema_params are ``FlatTree``s; ``tree_layout``
+    gives the dicts back (``policy.loss(tree_layout(state).params, ...)``)."""
 
     params: Any
     model_state: Any
@@ -67,8 +75,36 @@ def init_train_state(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainC
     key_init, key_rng = jax.random.split(key)
     params, model_state = policy.init(key_init, policy_cfg)
     ema_params = jax.tree_util.tree_map(jnp.copy, params) if train_cfg.ema else None
-    return TrainState(params=params, model_state=model_state, opt_state=optim.adamw_init(params),
-                      ema_params=ema_params, step=jnp.zeros((), jnp.int32), rng=key_rng)
+    state = TrainState(params=params, model_state=model_state, opt_state=optim.adamw_init(params),
+                       ema_params=ema_params, step=jnp.zeros((), jnp.int32), rng=key_rng)
+    return flat_layout(state) if train_cfg.flat_update else state
+
+
+def is_flat(state: TrainState) -> bool:
+    """Whether ``state`` is in the flat layout (``TrainConfig.flat_update``)."""
+    return isinstance(state.params, FlatTree)
+
+
+def flat_layout(state: TrainState) -> TrainState:
+    """``state`` with params, moments and EMA as FlatTrees of the params' layout (unchanged if flat)."""
+    if is_flat(state):
+        return state
+    params = FlatTree.of(state.params)
+
+    def flat(tree):  # the params' layout, so tree_map pairs every buffer with the params'
+        return None if tree is None else FlatTree(FlatTree.of(tree).buffer, params.layout)
+
+    opt = state.opt_state._replace(mu=flat(state.opt_state.mu), nu=flat(state.opt_state.nu))
+    return state._replace(params=params, opt_state=opt, ema_params=flat(state.ema_params))
+
+
+def tree_layout(state: TrainState) -> TrainState:
+    """``state`` with params, moments and EMA as trees again (what checkpoints store); exact."""
+    if not is_flat(state):
+        return state
+    opt = state.opt_state._replace(mu=state.opt_state.mu.tree(jnp.float32), nu=state.opt_state.nu.tree(jnp.float32))
+    return state._replace(params=state.params.tree(), opt_state=opt,
+                          ema_params=None if state.ema_params is None else state.ema_params.tree())
 
 
 def init_train_state_on_host(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainConfig) -> TrainState:
@@ -88,8 +124,8 @@ def make_train_step(policy: Policy, policy_cfg: PolicyConfig, train_cfg: TrainCo
     steps] (``schedule_array``) takes the schedule's length as data instead of ``train_cfg``'s constants,
     so it can change without a recompilation (``foarjax.training.fit``).
     """
-    def loss_fn(params, model_state, batch, key):
-        return policy.loss(params, model_state, policy_cfg, batch, key, train=True)
+    def loss_fn(params, model_state, batch, key):  # params a dict or a FlatTree: gradients come alike
+        return policy.loss(as_tree(params), model_state, policy_cfg, batch, key, train=True)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
     reads_cloud = "cloud_xyz" in required_obs_keys(policy_cfg)
