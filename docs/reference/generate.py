@@ -88,6 +88,7 @@ M = {
   "ema_power": "the EMA's power schedule exponent",
   "ema_max_decay": "the EMA's largest decay",
   "seed": "RNG seed of the training state (the trainer sets it from `run.seed`)",
+  "flat_update": "keep params, AdamW moments and EMA as one flat buffer each (`foarjax/training/flat.py`): the update is a few kernels instead of ~10 per parameter array; checkpoints store trees either way; equal to the tree layout to float32 rounding, not bit for bit",
  },
  "PolicyConfig": {
   "name": "the policy's name (set by `--policy`; a `policy.name` override must agree with it)",
