@@ -54,9 +54,9 @@ def flops_of(compiled) -> float | None:
     return float(cost["flops"]) if cost and "flops" in cost else None
 
 
-def bench_train(cfg, batch_size: int, num_points: int, repeats: int) -> dict:
+def bench_train(cfg, batch_size: int, num_points: int, repeats: int, flat_update: bool = False) -> dict:
     pol = policy.get(cfg.name)
-    train_cfg = TrainConfig(batch_size=batch_size, warmup_steps=10, total_steps=1000)
+    train_cfg = TrainConfig(batch_size=batch_size, warmup_steps=10, total_steps=1000, flat_update=flat_update)
     state = init_train_state(pol, cfg, train_cfg)
     batch = synthetic_batch(jax.random.PRNGKey(1), cfg, batch_size, num_points)
     step = jax.jit(make_train_step(pol, cfg, train_cfg), donate_argnums=0)
@@ -69,7 +69,7 @@ def bench_train(cfg, batch_size: int, num_points: int, repeats: int) -> dict:
         return metrics["loss"]
 
     first, ms = median_ms(one_step, repeats)
-    return {"batch": batch_size, "points": num_points, "first_call_s": first, "step_ms": ms,
+    return {"batch": batch_size, "points": num_points, "flat_update": flat_update, "first_call_s": first, "step_ms": ms,
             "samples_per_s": batch_size / (ms / 1e3), "flops_per_sample": None if flops is None else flops / batch_size}
 
 
@@ -111,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sample-repeats", type=int, default=100, help="0 skips the sampling latency")
     parser.add_argument("--sparse-points", type=int, nargs="*", default=[10_000, 50_000, 100_000])
     parser.add_argument("--sparse-batch", type=int, default=1)
+    parser.add_argument("--flat-update", action="store_true",
+                        help="the train step in the flat state layout (TrainConfig.flat_update)")
     parser.add_argument("--state-task", default="wipe", help="the task whose state size a state preset takes")
     parser.add_argument("--out", required=True, help="JSON output path")
     args = parser.parse_args(argv)
@@ -123,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {"policy": args.policy, "preset": args.preset, "dtype": args.dtype,
               "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
               "jax": jax.__version__}
-    result["train"] = bench_train(cfg, args.batch, args.points, args.repeats)
+    result["train"] = bench_train(cfg, args.batch, args.points, args.repeats, args.flat_update)
     write_json_atomic(args.out, result)  # the train figure survives a later stage cut off by a time limit
     print(f"train step: {result['train']['step_ms']:.2f} ms, first call {result['train']['first_call_s']:.1f} s", flush=True)
     result["sample"] = bench_sample(cfg, args.points, args.sample_repeats) if args.sample_repeats > 0 else None

@@ -29,7 +29,8 @@ from foarjax import policy
 from foarjax.common.atomic_io import write_json_atomic
 from foarjax.policy.synthetic import synthetic_batch
 from foarjax.training import optim
-from foarjax.training.step import TrainConfig, init_train_state, make_train_step
+from foarjax.training.flat import as_tree
+from foarjax.training.step import TrainConfig, init_train_state, make_train_step, tree_layout
 
 def entry_counts(hlo_text: str) -> dict:
     """{"instructions", "fusions", "by_op": {op: n}} of the ENTRY computation of an optimized HLO module."""
@@ -71,21 +72,21 @@ def compile_counts(fn, *args) -> dict:
     return counts
 
 
-def program_sizes(name: str, preset: str, batch: int, points: int, state_task: str) -> dict:
+def program_sizes(name: str, preset: str, batch: int, points: int, state_task: str, flat: bool = False) -> dict:
     cfg = policy.policy_preset(preset, name)
     if cfg.obs == "state":
         from foarjax import sim
 
         cfg = dataclasses.replace(cfg, state_dim=sim.make(state_task).state_dim)
     pol = policy.get(name)
-    train_cfg = TrainConfig(batch_size=batch, warmup_steps=10, total_steps=1000, ema=True)
+    train_cfg = TrainConfig(batch_size=batch, warmup_steps=10, total_steps=1000, ema=True, flat_update=flat)
     state = init_train_state(pol, cfg, train_cfg)
     data = synthetic_batch(jax.random.PRNGKey(1), cfg, batch, points)
-    leaves = jax.tree_util.tree_leaves(state.params)
+    leaves = jax.tree_util.tree_leaves(tree_layout(state).params)
     step = compile_counts(make_train_step(pol, cfg, train_cfg), state, data)
 
     def grads(params, model_state, batch_, key):
-        return jax.grad(lambda p: pol.loss(p, model_state, cfg, batch_, key, train=True)[0])(params)
+        return jax.grad(lambda p: pol.loss(as_tree(p), model_state, cfg, batch_, key, train=True)[0])(params)
 
     grad_counts = compile_counts(grads, state.params, state.model_state, data, jax.random.PRNGKey(0))
 
@@ -97,7 +98,8 @@ def program_sizes(name: str, preset: str, batch: int, points: int, state_task: s
 
     zeros = jax.tree_util.tree_map(jnp.zeros_like, state.params)
     update_counts = compile_counts(update, zeros, state.opt_state, state.params, state.ema_params, state.step)
-    return {"policy": name, "preset": preset, "batch": batch, "points": points, "param_leaves": len(leaves),
+    return {"policy": name, "preset": preset, "layout": "flat" if flat else "tree", "batch": batch, "points": points,
+            "param_leaves": len(leaves),
             "params": int(sum(x.size for x in leaves)), "step": step, "grads": grad_counts, "update": update_counts}
 
 
@@ -107,22 +109,28 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", default="small", choices=sorted(policy.PRESETS))
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--points", type=int, default=2048)
+    parser.add_argument("--layouts", nargs="+", default=["tree"], choices=("tree", "flat"),
+                        help="training-state layouts to compile (flat: TrainConfig.flat_update)")
     parser.add_argument("--state-task", default="wipe", help="the task whose state size a state preset takes")
     parser.add_argument("--out", required=True, help="JSON output path")
     args = parser.parse_args(argv)
-    rows = [program_sizes(p, args.preset, args.batch, args.points, args.state_task) for p in args.policies]
+    rows = [program_sizes(p, args.preset, args.batch, args.points, args.state_task, layout == "flat")
+            for layout in args.layouts for p in args.policies]
     device = jax.devices()[0]
     result = {"device": f"{device.platform}: {device.device_kind}", "jax": jax.__version__, "rows": rows}
     write_json_atomic(args.out, result)
     print(f"compiled on {result['device']}, preset {args.preset}, batch {args.batch}, {args.points} points")
-    print(f"{'policy':<14}{'leaves':>8}{'step instr':>12}{'fusions':>9}{'grads':>8}{'update':>8}{'compile s':>11}")
+    print(f"{'policy':<14}{'layout':>7}{'leaves':>8}{'step instr':>12}{'fusions':>9}{'grads':>8}{'update':>8}"
+          f"{'compile s':>11}")
     for r in rows:
-        print(f"{r['policy']:<14}{r['param_leaves']:>8}{r['step']['instructions']:>12}{r['step']['fusions']:>9}"
-              f"{r['grads']['instructions']:>8}{r['update']['instructions']:>8}{r['step']['compile_s']:>11.1f}")
-    if len(rows) > 1:
-        base = rows[-1]["step"]["instructions"]
-        for r in rows[:-1]:
-            print(f"{r['policy']}/{rows[-1]['policy']} step instructions: {r['step']['instructions'] / base:.2f}")
+        print(f"{r['policy']:<14}{r['layout']:>7}{r['param_leaves']:>8}{r['step']['instructions']:>12}"
+              f"{r['step']['fusions']:>9}{r['grads']['instructions']:>8}{r['update']['instructions']:>8}"
+              f"{r['step']['compile_s']:>11.1f}")
+    for layout in args.layouts:
+        same = [r for r in rows if r["layout"] == layout]
+        for r in same[:-1]:
+            print(f"{layout}: {r['policy']}/{same[-1]['policy']} step instructions: "
+                  f"{r['step']['instructions'] / same[-1]['step']['instructions']:.2f}")
     return 0
 
 
