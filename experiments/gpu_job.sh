@@ -93,7 +93,7 @@ for st in "$@"; do
         mkdir -p runs && cat "$cin/$name.tgz"* | tar xzf - -C runs && log "state of $name brought in from $cin"; fi
       if [ "${OBS:-}" = state ]; then make_demos "$data" wipe --no-render; else make_demos "$data" wipe; fi
       from=$(python3 "$(dirname "$0")/run_ledger.py" step "$run"); t_seg=$(date +%s)
-      tl=${TL:-$(( $(left) - ${EVAL_RESERVE:-240} ))}
+      tl=${TL:-$(( $(left) - ${EVAL_RESERVE:-240} ))}; [ "$tl" -lt 30 ] && tl=30  # a too-short LIMIT still trains a little
       if [ "$from" -gt 0 ]; then
         python3 -m foarjax.train --out "$run" --resume --time-limit "$tl" --log-every 50 --quiet >> "$R/train_$name.log" 2>&1
       else
