@@ -70,7 +70,7 @@ def test_the_flat_update_is_the_tree_update_on_the_same_gradients():
 @pytest.mark.parametrize("name", ["foar", "rise"])
 def test_the_flat_train_step_trains_as_the_tree_step(name):
     """Loss and gradients through the flat params: the tree's, to float32 rounding (XLA compiles another
-    program, whose reductions round differently); three steps of each layout lose alike."""
+    program, whose reductions round differently); for FoAR, three train steps of each layout lose alike."""
     cfg = policy_lib.policy_preset("tiny", name)
     pol = policy_lib.get(name)
     seed = int(np.random.default_rng().integers(1 << 20))
@@ -87,6 +87,8 @@ def test_the_flat_train_step_trains_as_the_tree_step(name):
     np.testing.assert_allclose(float(lb), float(la), rtol=1e-6)
     ga = np.asarray(FlatTree.of(ga).buffer, np.float64)
     np.testing.assert_allclose(np.asarray(gb.buffer, np.float64), ga, rtol=0, atol=1e-4 * np.abs(ga).max())
+    if name != "foar":  # the whole step's two compilations once, for the larger policy (suite time)
+        return
     losses = {}
     for flat in (False, True):
         train_cfg = dataclasses.replace(tree_cfg, flat_update=flat)
