@@ -29,8 +29,8 @@ class TrainConfig:
     ``ema`` keeps Diffusion Policy's power-schedule EMA of the params (power 0.75, max 0.9999).
     ``flat_update``: the state keeps params, AdamW moments and EMA as flat buffers (``training.flat``), so
     clipping, AdamW and EMA are a few kernels instead of ~10 per parameter array; checkpoints store trees
-    either way. The same values as the tree layout, except the gradient norm: one float32 sum over the
-    buffer instead of a sum of per-array sums (rounding; it scales the update only where clipping acts)."""
+    either way. The tree layout's values to float32 rounding, not bit for bit: XLA compiles another program
+    (docs/decisions/training.md; tests/test_flat_update.py)."""
 
     lr: float = 3e-4
     beta1: float = 0.95
