@@ -26,6 +26,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from foarjax.common.atomic_io import write_text_atomic  # noqa: E402
 from foarjax.runs.artifacts import run_paths  # noqa: E402
 from foarjax.runs.checkpoint import list_checkpoints  # noqa: E402
+from foarjax.training.report import read_metrics  # noqa: E402
 
 LEDGER_FILE = "ledger.jsonl"
 
@@ -49,23 +50,15 @@ def card_name(device_file: str | None) -> str:
 
 def read_rows(run_dir: str) -> list[dict]:
     path = os.path.join(run_dir, LEDGER_FILE)
-    if not os.path.isfile(path):
-        return []
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+    return read_metrics(path) if os.path.isfile(path) else []
 
 
 def last_loss(run_dir: str, to_step: int) -> float | None:
     path = run_paths(run_dir).metrics
     if not os.path.isfile(path):
         return None
-    loss = None
-    with open(path) as f:
-        for line in f:
-            row = json.loads(line) if line.strip() else {}
-            if "loss" in row and row.get("step", 0) <= to_step:
-                loss = row["loss"]
-    return loss
+    logged = [r["loss"] for r in read_metrics(path) if "loss" in r and r.get("step", 0) <= to_step]
+    return logged[-1] if logged else None
 
 
 def segment_row(run_dir: str, from_step: int, wall_s: float, device_file: str | None = None,
