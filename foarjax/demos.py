@@ -15,7 +15,7 @@ import sys
 import time
 
 from foarjax import _xla_env
-from foarjax.collect.generate import TASKS, DemoRequest
+from foarjax.collect.generate import EXPERTS, TASKS, DemoRequest
 from foarjax.common.disturbances import DISTURBANCE_CHOICES
 
 
@@ -44,6 +44,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--no-render", action="store_true", help="skip RGB-D rendering (no rgb/depth fields)")
     parser.add_argument("--disturbance", default="none", choices=DISTURBANCE_CHOICES,
                         help="robustness disturbance for wipe_general: new ink, board moved, or both (default none)")
+    parser.add_argument("--expert", default="true", choices=EXPERTS,
+                        help="what the scripted expert knows of the grasp offset: true (it knows it; default), "
+                             "nominal (it assumes the nominal grasp, as vision alone would), ft (it finds "
+                             "contact with the wrist F/T and regulates the pressing force)")
     parser.add_argument("--max-steps", type=int, default=None,
                         help="cap the episode length in control steps at 10 Hz (default: the task's)")
     parser.add_argument("--camera", default=None, metavar="WxH", help="camera resolution, e.g. 64x48 (default: the task's, 128x96)")
@@ -63,8 +67,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     try:
         args.request = DemoRequest(
             task=args.task, num=args.num, out=args.out, seed=args.seed, batch=args.batch, render=not args.no_render,
-            disturbance=args.disturbance, max_steps=args.max_steps, camera=camera, overwrite=args.overwrite,
-            steps_per_call=args.steps_per_call, progress=not args.quiet).checked()
+            disturbance=args.disturbance, expert=args.expert, max_steps=args.max_steps, camera=camera,
+            overwrite=args.overwrite, steps_per_call=args.steps_per_call, progress=not args.quiet).checked()
     except ValueError as err:
         parser.error(str(err))
     args.out, args.batch, args.camera = args.request.out, args.request.batch, camera

@@ -150,3 +150,31 @@ def test_tiny_end_to_end_run_is_valid_and_bit_identical(tmp_path, capsys, monkey
     assert np.all(ds["length"] <= 4) and ds.episode(2)["rgb"].shape[1:] == (12, 16, 3)
     assert os.path.isfile(tmp_path / "a" / "preview" / "episode0_ft.png")
     assert not os.path.exists(tmp_path / "b" / "preview")
+
+
+@pytest.mark.parametrize("expert, overrides", [("true", None), ("ft", {"grasp_knowledge": "ft"})])
+def test_expert_choice_reaches_the_collector_and_the_dataset(tmp_path, monkeypatch, expert, overrides):
+    """--expert picks the scripted expert's grasp_knowledge (the default runs it without overrides, so older
+    datasets regenerate unchanged) and is written into the dataset's generator config."""
+    from foarjax.data import open_dataset
+    from foarjax.sim import rollout
+
+    seen = {}
+
+    def fake_collector(task, *, render, expert_overrides, steps, steps_per_call):
+        seen.update(render=render, overrides=expert_overrides)
+        return lambda keys: keyed_rollout(keys, t_max=4)
+
+    monkeypatch.setattr(rollout, "make_collector", fake_collector)
+    args = demos.parse_args(["--num", "2", "--no-render", "--expert", expert, "--out", str(tmp_path / "d"), "--quiet"])
+    summary = generate.generate_demos(args.request)
+    assert seen == {"render": False, "overrides": overrides} and summary["expert"] == expert
+    assert open_dataset(tmp_path / "d").meta["generator_config"]["expert"] == expert
+
+
+def test_unknown_expert_is_one_clear_error(capsys):
+    with pytest.raises(SystemExit):
+        demos.parse_args(["--expert", "oracle"])
+    assert "--expert" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--expert must be one of true, nominal, ft"):
+        generate.DemoRequest(expert="oracle").checked()

@@ -16,13 +16,18 @@ from foarjax.common.atomic_io import folder_bytes
 from foarjax.common.disturbances import disturbance_name
 
 TASKS = ("wipe", "wipe_general", "peel", "chop")  # the built-in ones (``sim.TASK_NAMES``, without importing MuJoCo)
+# what the scripted expert knows of the grasp offset (every built-in expert's ``grasp_knowledge``)
+EXPERTS = ("true", "nominal", "ft")
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoRequest:
     """What to generate. ``out`` defaults to ``data/<task>``, ``batch`` to ``min(num, 8)`` episodes per vmapped
     rollout; ``render=False`` skips RGB-D (enough for state observations); ``camera`` is (width, height);
-    ``max_steps`` caps the episode in 10 Hz control steps; ``steps_per_call`` splits the jitted loop."""
+    ``max_steps`` caps the episode in 10 Hz control steps; ``steps_per_call`` splits the jitted loop;
+    ``expert`` is the expert's ``grasp_knowledge``: "true" (it knows the grasp offset), "nominal" (it assumes
+    the nominal grasp) or "ft" (it finds contact with the wrist F/T and regulates the force: every decision
+    from what a force-aware policy can observe too; docs/decisions/data.md)."""
     task: str = "wipe"
     num: int = 8
     out: Optional[str] = None
@@ -34,6 +39,7 @@ class DemoRequest:
     camera: Optional[tuple[int, int]] = None
     overwrite: bool = False
     steps_per_call: Optional[int] = None
+    expert: str = "true"
     progress: bool = True
 
     def checked(self) -> "DemoRequest":
@@ -47,6 +53,8 @@ class DemoRequest:
             if value is not None and value < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
         disturbance_name(self.disturbance)  # ValueError naming the choices
+        if self.expert not in EXPERTS:
+            raise ValueError(f"--expert must be one of {', '.join(EXPERTS)}, got {self.expert!r}")
         if self.disturbance != "none" and self.task != "wipe_general":
             raise ValueError(f"--disturbance {self.disturbance} applies to wipe_general only, not {self.task}")
         if self.camera is not None and (len(self.camera) != 2 or min(self.camera) < 1):
@@ -144,13 +152,17 @@ def generate_demos(request: DemoRequest) -> dict:
     generator_config = {
         "command": "python -m foarjax.demos", "task": request.task, "num": request.num, "seed": request.seed,
         "batch": request.batch, "render": request.render, "disturbance": request.disturbance,
-        "max_steps": request.max_steps, "steps_per_call": request.steps_per_call, "task_config": to_dict(task.cfg),
+        "max_steps": request.max_steps, "steps_per_call": request.steps_per_call, "expert": request.expert,
+        "task_config": to_dict(task.cfg),
         "versions": versions(),
     }
     with DatasetWriter(request.out, task=request.task, generator_config=generator_config,
                        overwrite=request.overwrite) as writer:
         steps = min(request.max_steps or task.cfg.episode_steps, task.cfg.episode_steps)
-        rollout = make_collector(task, render=request.render, steps=steps, steps_per_call=request.steps_per_call)
+        # the default expert runs with no overrides, so its datasets stay what they were before ``expert``
+        overrides = None if request.expert == "true" else {"grasp_knowledge": request.expert}
+        rollout = make_collector(task, render=request.render, expert_overrides=overrides, steps=steps,
+                                 steps_per_call=request.steps_per_call)
         setup_s = time.perf_counter() - start
         run = stream_batches(rollout, episode_seeds(request.seed, request.num), request.batch, writer,
                              progress=request.progress, desc=f"{request.task} demos")
@@ -160,7 +172,7 @@ def generate_demos(request: DemoRequest) -> dict:
     meta = validate_dataset(request.out, expected_task=request.task)
     validate_s = time.perf_counter() - validate_start
     return {
-        "task": request.task, "episodes": request.num, "expert_asr": float(run["success"].mean()),
+        "task": request.task, "episodes": request.num, "expert": request.expert, "expert_asr": float(run["success"].mean()),
         "mean_score": float(run["score"].mean()), "std_score": float(run["score"].std()),
         "steps": meta["num_steps"], "demos_per_s": request.num / run["run_s"],
         "physics_steps_per_s": run["lane_steps"] * SUBSTEPS / run["run_s"],
@@ -186,7 +198,7 @@ def versions() -> dict:
 def format_summary(summary: dict) -> str:
     """A two-column table of the run's numbers."""
     rows = [
-        ("task", summary["task"]), ("episodes", summary["episodes"]), ("control steps", summary["steps"]),
+        ("task", summary["task"]), ("expert", summary.get("expert", "true")), ("episodes", summary["episodes"]), ("control steps", summary["steps"]),
         ("expert ASR", f"{summary['expert_asr']:.3f}"),
         ("mean score", f"{summary['mean_score']:.3f} ± {summary['std_score']:.3f}"),
         ("demos/s", f"{summary['demos_per_s']:.2f}"),
