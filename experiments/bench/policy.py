@@ -20,7 +20,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 
 from foarjax.common.atomic_io import write_json_atomic
 from foarjax import policy

@@ -14,7 +14,6 @@ jit it, vmap it over environments. Model and parameters: docs/decisions/sensors.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Callable, NamedTuple, Optional, Sequence
 
