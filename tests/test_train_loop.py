@@ -350,6 +350,10 @@ def test_cli_resume_of_a_finished_run_runs_no_step(runs, capsys):
     assert f"{STEPS} -> {STEPS}" in capsys.readouterr().out
     assert train.main(["--out", resumed["run_dir"], "--resume", "--quiet", "--train.lr=1.0"]) == 2
     assert "train config differs" in capsys.readouterr().err
+    # more steps than the schedule has would train at learning rate 0: one clear line instead
+    assert train.main(["--out", resumed["run_dir"], "--resume", "--quiet", "--steps", str(STEPS + 4)]) == 2
+    err = capsys.readouterr().err
+    assert f"schedule ends at step {STEPS}" in err and "learning rate 0" in err and len(err.splitlines()) == 1
 
 
 def test_first_batch_checks_warn_only_on_overflow_or_empty_clouds():
@@ -430,3 +434,20 @@ def test_export_holds_the_inference_weights_and_loads_like_the_run(runs, tmp_pat
         train_loop.resume_configs(str(tmp_path / "plain"), {"steps": 2 * STEPS})
     assert export.main(["--ckpt", str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_resume_past_the_schedule_is_refused_before_any_work(tmp_path):
+    """A committed run's config.json (8 000 steps, schedule 8 000): resuming to 8 000 is allowed, to 9 000
+    would train at learning rate 0 past step 8 000, so the run folder check refuses it with one line."""
+    import shutil
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    shutil.copy(os.path.join(here, "..", "experiments", "results", "wipe", "foar-state-head256", "config.json"),
+                tmp_path / "config.json")
+    assert train_loop.check_run_folder(train_loop.resume_configs(str(tmp_path), {"steps": 8000}), str(tmp_path),
+                                       resume=True)["run"]["steps"] == 8000
+    with pytest.raises(ValueError, match="--resume --steps 9000: this run's learning-rate schedule ends at step "
+                                         "8000 .* learning rate 0; resume to at most 8000 steps") as err:
+        train_loop.check_run_folder(train_loop.resume_configs(str(tmp_path), {"steps": 9000}), str(tmp_path),
+                                    resume=True)
+    assert "\n" not in str(err.value)

@@ -192,6 +192,11 @@ def check_run_folder(cfgs: RunConfigs, run_dir: str, resume: bool) -> dict | Non
     if resume and cfgs.run.fit_steps:
         raise ValueError("--steps auto fits the schedule when a run starts; --resume continues a run to the "
                          f"steps saved in {paths.config}: leave --steps out (or pass a number)")
+    if resume and cfgs.run.steps > cfgs.train.total_steps:
+        raise ValueError(f"--resume --steps {cfgs.run.steps}: this run's learning-rate schedule ends at step "
+                         f"{cfgs.train.total_steps} (train.total_steps in {paths.config}), so every step past it "
+                         f"would train at learning rate 0; resume to at most {cfgs.train.total_steps} steps, or "
+                         f"start a new run with --steps {cfgs.run.steps}")
     return saved
 
 
