@@ -9,7 +9,7 @@
 #   TRAIN_ARGS=--train.batch_size=256 bash experiments/state_study.sh bench:wipe:foar bench:wipe:rise steps:wipe:120 \
 #       train:wipe:foar train:wipe:rise eval:wipe:foar::1000 eval:wipe:rise::1000      # one GPU job, equal steps
 #
-# stages: demos:T (50 demos of task T without rendering, seeds 0-49, into data/T-state)
+# stages: demos:T (50 demos of task T without rendering, seeds 0-49, into data/T-state; see EXPERT)
 #   | train:T:P[:N] (policy P, preset state, N steps (default STEPS), EMA, a checkpoint every 1000 steps,
 #     into runs/T-P-state; TL caps its time, RESUME=1 continues a cut run)
 #   | eval:T:P[:MODE[:E]] (rollout --reactive MODE (default on), E episodes (default 200), --seed EVAL_SEED,
@@ -22,47 +22,50 @@
 #     (bench:T:P, batch B, default 256) trains in S seconds, in thousands, 2 000 to 20 000; equal steps for all)
 # env: RESULTS, PACK, LIMIT (s, the job's budget, default 600), STEPS (default 6000), TL (train time limit, s,
 #   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes),
-#   TRAIN_ARGS (more train flags, e.g. "--train.batch_size=256 --policy.head_down_dims=(128,256)").
+#   TRAIN_ARGS (more train flags, e.g. "--train.batch_size=256 --policy.head_down_dims=(128,256)"),
+#   EXPERT (the demos' scripted expert, foarjax.demos --expert: true (default) or ft; with ft the demos go into
+#   data/T-state-ft and the runs into runs/T-P-state-ft, so both studies can live side by side).
 source "$(dirname "$0")/job_setup.sh"
+EXPERT=${EXPERT:-true}; sfx=""; [ "$EXPERT" != true ] && sfx=-$EXPERT
 
 for st in "$@"; do
   log "stage $st (left $(left) s)"
   IFS=: read -r kind t p x y <<< "$st"
-  run=runs/$t-$p-state
+  run=runs/$t-$p-state$sfx; data=data/$t-state$sfx
   case $kind in
-    demos) make_demos "data/$t-state" "$t" --no-render ;;
+    demos) make_demos "$data" "$t" --no-render --expert "$EXPERT" ;;
     train)
       if [ -d "$run/checkpoints" ] && [ "${RESUME:-0}" = 1 ]; then
-        python3 -m foarjax.train --out "$run" --resume --time-limit "${TL:-240}" --quiet >> "$R/train_$t-$p.log" 2>&1
+        python3 -m foarjax.train --out "$run" --resume --time-limit "${TL:-240}" --quiet >> "$R/train_$t-$p$sfx.log" 2>&1
         log "train (resumed) rc=$?"
       elif [ -d "$run/checkpoints" ]; then log "run $run exists, reused"; else
         python3 -m foarjax.train --task "$t" --policy "$p" --preset state --steps "${x:-${STEPS:-6000}}" \
-          --data "data/$t-state" --out "$run" --train.ema=True --ckpt-every 1000 --ckpt-min-seconds 0 \
+          --data "$data" --out "$run" --train.ema=True --ckpt-every 1000 --ckpt-min-seconds 0 \
           --run.keep_last=20 --log-every 100 --time-limit "${TL:-240}" --seed 0 --quiet ${TRAIN_ARGS:-} \
-          > "$R/train_$t-$p.log" 2>&1
+          > "$R/train_$t-$p$sfx.log" 2>&1
         log "train rc=$?"; fi
-      tail -12 "$R/train_$t-$p.log"
-      mkdir -p "$R/$t-$p"; cp "$run/config.json" "$run/metrics.jsonl" "$run/loss.png" "$R/$t-$p/" 2>/dev/null ;;
+      tail -12 "$R/train_$t-$p$sfx.log"
+      mkdir -p "$R/$t-$p$sfx"; cp "$run/config.json" "$run/metrics.jsonl" "$run/loss.png" "$R/$t-$p$sfx/" 2>/dev/null ;;
     eval)
       mode=${x:-on}; eps=${y:-200}; ev=eval-$mode-$eps
       python3 -m foarjax.rollout --ckpt "$run" --episodes "$eps" --batch "${BATCH:-$eps}" --reactive "$mode" \
-        --seed "${EVAL_SEED:-0}" --videos 0 --out "$run/$ev" --quiet > "$R/${ev}_$t-$p.log" 2>&1
-      log "eval rc=$?"; tail -24 "$R/${ev}_$t-$p.log"
-      mkdir -p "$R/$t-$p/$ev"; cp "$run/$ev/metrics.json" "$R/$t-$p/$ev/" 2>/dev/null
+        --seed "${EVAL_SEED:-0}" --videos 0 --out "$run/$ev" --quiet > "$R/${ev}_$t-$p$sfx.log" 2>&1
+      log "eval rc=$?"; tail -24 "$R/${ev}_$t-$p$sfx.log"
+      mkdir -p "$R/$t-$p$sfx/$ev"; cp "$run/$ev/metrics.json" "$R/$t-$p$sfx/$ev/" 2>/dev/null
       if [ "$t" = wipe ]; then
-        python3 experiments/eval_breakdown.py "$run/$ev/metrics.json" --out "$R/$t-$p/$ev/breakdown.json" \
-          > "$R/$t-$p/$ev/breakdown.md" 2>&1; cat "$R/$t-$p/$ev/breakdown.md"; fi ;;
+        python3 experiments/eval_breakdown.py "$run/$ev/metrics.json" --out "$R/$t-$p$sfx/$ev/breakdown.json" \
+          > "$R/$t-$p$sfx/$ev/breakdown.md" 2>&1; cat "$R/$t-$p$sfx/$ev/breakdown.md"; fi ;;
     curve)
       eps=${x:-200}
       python3 experiments/learning_curve.py "$run" --episodes "$eps" --batch "${BATCH:-$eps}" --seed "${EVAL_SEED:-0}" \
-        --out "$R/$t-$p/curve.json" > "$R/curve_$t-$p.log" 2>&1
-      log "curve rc=$?"; tail -12 "$R/curve_$t-$p.log" ;;
+        --out "$R/$t-$p$sfx/curve.json" > "$R/curve_$t-$p$sfx.log" 2>&1
+      log "curve rc=$?"; tail -12 "$R/curve_$t-$p$sfx.log" ;;
     export)
-      rm -rf "exports/$t/$p-state"; mkdir -p "exports/$t"
-      python3 -m foarjax.export --ckpt "$run" --out "exports/$t/$p-state" > "$R/export_$t-$p.log" 2>&1
-      log "export rc=$?"; tail -3 "$R/export_$t-$p.log"
-      tar czf "export_${t}_$p.tgz" -C exports "$t/$p-state"
-      split_parts "export_${t}_$p.tgz" ;;
+      rm -rf "exports/$t/$p-state$sfx"; mkdir -p "exports/$t"
+      python3 -m foarjax.export --ckpt "$run" --out "exports/$t/$p-state$sfx" > "$R/export_$t-$p$sfx.log" 2>&1
+      log "export rc=$?"; tail -3 "$R/export_$t-$p$sfx.log"
+      tar czf "export_${t}_$p$sfx.tgz" -C exports "$t/$p-state$sfx"
+      split_parts "export_${t}_$p$sfx.tgz" ;;
     bench)
       python3 experiments/bench/policy.py --policy "$p" --preset state --state-task "$t" --batch "${x:-256}" \
         --sample-repeats 50 --out "$R/bench_${t}_$p.json" > "$R/bench_$t-$p.log" 2>&1
