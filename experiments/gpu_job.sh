@@ -17,6 +17,8 @@
 #     parts of 15 MB. PRESET (compact), OBS (the preset's; "state" renders nothing), DATA (data/wipe), VIDEOS (0).)
 #   | loop_rate[:P] (experiments/bench/train_loop_rate.py on data/wipe: sampler, step and wait patterns apart)
 #   | probe[:P[:steps[:scenes]]] (experiments/localization_probe.py, batch 64; scenes 0 = fresh draws)
+#   | speed[:ROWS] (experiments/bench/speed_rows.py: the speed goals' rows, comma-separated, default all;
+#     ANCHOR=path/to/torch_anchor.py adds the PyTorch anchor in the same call; results in $R/speed.json)
 #   (P a policy, R a run name: P, P-aug or P-noaug; runs live in runs/wipe-R, demos in data/wipe)
 # env: RESULTS; LIMIT (s, the job's own budget: later stages get what is left, default 600);
 #   EVAL_ARGS (more rollout flags); TL (train time limit, s, default 200; a run it cuts short continues with RESUME=1 in a later call on the
@@ -115,6 +117,12 @@ for st in "$@"; do
       tar czf "$sout/$name.tgz" -C runs "$name/config.json" "$name/metrics.jsonl" "$name/ledger.jsonl" \
         "$name/checkpoints/ckpt_$to" && split_parts "$sout/$name.tgz"
       log "state of $name at step $to written to $sout: $(ls "$sout" | grep -c "^$name.tgz") file(s)" ;;
+    speed)
+      # the speed goals of docs/performance.md in one call (experiments/bench/speed_rows.py), the PyTorch
+      # anchor beside them when $ANCHOR names its script (copy ../shared/bench/torch_anchor.py into a carried folder)
+      timeout $(( $(left) - 5 )) python3 experiments/bench/speed_rows.py --rows "${a:-anchor,paper,small,demos,compile,eval1000}" \
+        ${ANCHOR:+--anchor "$ANCHOR"} --limit $(( $(left) - 20 )) --out "$R/speed.json" > "$R/speed.log" 2>&1
+      log "speed rc=$?"; tail -24 "$R/speed.log" ;;
     *) log "unknown stage $st" ;;
   esac
   pack
