@@ -153,8 +153,7 @@ def generate_demos(request: DemoRequest) -> dict:
         "command": "python -m foarjax.demos", "task": request.task, "num": request.num, "seed": request.seed,
         "batch": request.batch, "render": request.render, "disturbance": request.disturbance,
         "max_steps": request.max_steps, "steps_per_call": request.steps_per_call, "expert": request.expert,
-        "task_config": to_dict(task.cfg),
-        "versions": versions(),
+        "task_config": to_dict(task.cfg), "versions": versions(),
     }
     with DatasetWriter(request.out, task=request.task, generator_config=generator_config,
                        overwrite=request.overwrite) as writer:
@@ -172,7 +171,8 @@ def generate_demos(request: DemoRequest) -> dict:
     meta = validate_dataset(request.out, expected_task=request.task)
     validate_s = time.perf_counter() - validate_start
     return {
-        "task": request.task, "episodes": request.num, "expert": request.expert, "expert_asr": float(run["success"].mean()),
+        "task": request.task, "episodes": request.num, "expert": request.expert,
+        "expert_asr": float(run["success"].mean()),
         "mean_score": float(run["score"].mean()), "std_score": float(run["score"].std()),
         "steps": meta["num_steps"], "demos_per_s": request.num / run["run_s"],
         "physics_steps_per_s": run["lane_steps"] * SUBSTEPS / run["run_s"],
@@ -198,7 +198,8 @@ def versions() -> dict:
 def format_summary(summary: dict) -> str:
     """A two-column table of the run's numbers."""
     rows = [
-        ("task", summary["task"]), ("expert", summary.get("expert", "true")), ("episodes", summary["episodes"]), ("control steps", summary["steps"]),
+        ("task", summary["task"]), ("expert", summary.get("expert", "true")), ("episodes", summary["episodes"]),
+        ("control steps", summary["steps"]),
         ("expert ASR", f"{summary['expert_asr']:.3f}"),
         ("mean score", f"{summary['mean_score']:.3f} ± {summary['std_score']:.3f}"),
         ("demos/s", f"{summary['demos_per_s']:.2f}"),
