@@ -93,9 +93,9 @@ def measure(row: str, args, size: dict, work: str, cap: float, done: dict) -> di
         path = os.path.join(work, "torch_anchor.json")
         if code != 0 or not os.path.exists(path):
             return {"rc": code, "wall_s": wall, "log_tail": text[-800:]}
-        rows = {r["what"]: r for r in json.load(open(path))["rows"]}
-        train = next((r for w, r in rows.items() if "train" in w and "compile" in w), {})
-        infer = next((r for w, r in rows.items() if "inference" in w and "compile" in w), {})
+        compiled = [r for r in json.load(open(path))["rows"] if "compile" in r["what"]]
+        train = next((r for r in compiled if "train" in r["what"]), {})
+        infer = next((r for r in compiled if "inference" in r["what"]), {})
         return {"rc": 0, "wall_s": wall, "samples_per_s": train.get("samples_per_s"), "sample_ms": infer.get("ms")}
     if row == "paper":
         return policy_row("foar", size["paper"], size["repeats"], 20, os.path.join(work, "paper.json"), cap)
@@ -223,6 +223,7 @@ def main(argv=None) -> int:
 
 
 def _device() -> str:
+    # in a child process: jax in this one would take the GPU's memory from the rows' processes
     probe = "import jax; d = jax.devices()[0]; print(d.platform + ': ' + d.device_kind)"
     code, _, text = run([sys.executable, "-c", probe], 60)
     return text.strip().splitlines()[-1] if code == 0 and text.strip() else "unknown"

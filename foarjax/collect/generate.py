@@ -198,7 +198,7 @@ def versions() -> dict:
 def format_summary(summary: dict) -> str:
     """A two-column table of the run's numbers."""
     rows = [
-        ("task", summary["task"]), ("expert", summary.get("expert", "true")), ("episodes", summary["episodes"]),
+        ("task", summary["task"]), ("expert", summary["expert"]), ("episodes", summary["episodes"]),
         ("control steps", summary["steps"]),
         ("expert ASR", f"{summary['expert_asr']:.3f}"),
         ("mean score", f"{summary['mean_score']:.3f} ± {summary['std_score']:.3f}"),
