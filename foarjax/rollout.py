@@ -22,6 +22,7 @@ from foarjax import _xla_env
 from foarjax.common.disturbances import DISTURBANCE_CHOICES, disturbance_name
 
 REACTIVE_CHOICES = ("on", "off", "phi1", "detect")
+ENSEMBLE_CHOICES = ("act", "new", "old", "avg")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -41,6 +42,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--reactive", default="on", choices=REACTIVE_CHOICES,
                         help="on: Algorithm 1; off: no reactive control; phi1: φ := 1; detect: contact detection "
                              "from the current F/T instead of prediction (default on)")
+    parser.add_argument("--inference-every", type=int, default=None, metavar="N",
+                        help="control steps between policy calls, Algorithm 1's N_inference (default 8, the authors')")
+    parser.add_argument("--ensemble", default=None, choices=ENSEMBLE_CHOICES,
+                        help="how overlapping chunks make one action: act (exponential weights, k 0.01, the "
+                             "authors'), new (the newest chunk), old (the oldest), avg (plain mean); default act")
+    parser.add_argument("--noise", default="fresh", choices=("fresh", "episode"),
+                        help="the diffusion head's starting noise: fresh at every inference (the authors') or one "
+                             "draw per episode, reused (chunks keep to one mode of the demos; default fresh)")
     parser.add_argument("--policy", default=None, help="refuse a checkpoint of any other policy (e.g. foar)")
     parser.add_argument("--seed", type=int, default=0, help="episode i uses key i of split(PRNGKey(seed)) (default 0)")
     parser.add_argument("--videos", type=int, default=1, help="episodes with an mp4 video (default 1, at most --batch)")
@@ -54,7 +63,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="control steps per jitted call (default: the whole episode in one call; "
                              "docs/performance.md says when chunks are faster)")
     args = parser.parse_args(argv)
-    for name in ("episodes", "batch", "max_steps", "steps_per_call"):
+    for name in ("episodes", "batch", "max_steps", "steps_per_call", "inference_every"):
         value = getattr(args, name)
         if value is not None and value < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {value}")
@@ -80,10 +89,12 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     ckpt = args.ckpt if args.ckpt is not None else latest_run()
     trained = load_trained_policy(ckpt, expected_policy=args.policy)
     batch = args.batch or min(args.episodes, 2)
+    reactive = ev.reactive_config(args.reactive, inference_every=args.inference_every, ensemble=args.ensemble)
     eval_cfg = ev.EvalConfig(episodes=args.episodes, batch=min(batch, args.episodes), max_steps=args.max_steps,
-                             reactive=ev.reactive_config(args.reactive), disturbance=args.disturbance,
+                             reactive=reactive, disturbance=args.disturbance,
                              seed=args.seed, video_episodes=min(args.videos, batch), inference_dtype=args.dtype,
-                             tare_thresholds=not args.no_tare, steps_per_call=args.steps_per_call)
+                             tare_thresholds=not args.no_tare, steps_per_call=args.steps_per_call,
+                             noise=args.noise)
     task = ev.make_eval_task(trained, eval_cfg)
     out_dir = args.out or os.path.join(run_folder_of(ckpt), "eval_" + datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
     log(f"evaluating {trained.policy_cfg.name} (step {trained.step}) on {trained.task}: {eval_cfg.episodes} episodes, "
@@ -99,7 +110,6 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     os.makedirs(out_dir, exist_ok=True)  # only now: an interrupted evaluation leaves no folder behind
     metrics = result["metrics"]
     summary = stats.summarize_metrics(metrics, seed=args.seed)
-    reactive = ev.reactive_config(args.reactive)
     files = {}
     frames = result["frames"]
     fps = 1.0 / (CONTROL_DT * reactive.inference_every)

@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 
 from foarjax import sim
-from foarjax.control import ReactiveConfig
+from foarjax.control import EnsembleConfig, ReactiveConfig
 from foarjax.data.normalize import fixed_norm_stats
 from foarjax.data.pipeline import PipelineConfig
-from foarjax.evaluation.closed_loop import (EvalConfig, chunk_to_world, episode_keys, fill_nonfinite, init_ft_history,
-                              make_closed_loop, make_eval_task, push_ft_history, reactive_config, world_to_chunk)
+from foarjax.evaluation.closed_loop import (EvalConfig, chunk_to_world, episode_keys, fill_nonfinite, inference_keys,
+                                            init_ft_history, make_closed_loop, make_eval_task, push_ft_history,
+                                            reactive_config, world_to_chunk)
 from foarjax.common.geometry import matrix_to_rotation_6d
 from foarjax.policy import policy_preset
 from foarjax.runs.artifacts import TrainedPolicy
@@ -32,13 +33,17 @@ POLICY_CFG = policy_preset("tiny", "foar")
 @dataclasses.dataclass(frozen=True)
 class ChunkPolicy:
     """Stand-in policy: φ = mean of the normalized F/T history's |Fz| (in [0, 1) for the test's loads),
-    chunk = params["chunk"] (B, T_a, 10), one per env. Exercises the loop, not a network."""
+    chunk = params["chunk"] (B, T_a, 10), one per env. Exercises the loop, not a network. With
+    params["phi_from_key"] present, φ is instead a uniform draw in [0, 0.5) from the sampler's key, one per
+    env: φ then shows which x_T the diffusion head would have started from."""
 
     name: str = "foar"
 
     def sample_fn(self, cfg):
         def sample(params, state, obs, key):
             phi = jnp.clip(jnp.mean(jnp.abs(obs["ft"][..., 2]), axis=1), 0.0, 1.0)
+            if "phi_from_key" in params:
+                phi = 0.5 * jax.random.uniform(key, phi.shape)
             return phi, params["chunk"]
         return sample
 
@@ -177,15 +182,19 @@ def test_chunk_camera_world_round_trip_and_reference():
 @pytest.mark.parametrize("switch", ["off", pytest.param("phi1", marks=pytest.mark.slow),
                                     pytest.param("detect", marks=pytest.mark.slow)])
 def test_reactive_switches(trained, switch):
-    """Each ablation switch; "off" also feeds env 1 a NaN chunk, "detect" runs a sensor that drops out.
-    "phi1" runs its 9 steps as three jitted calls of 3 (steps_per_call): the step-8 checks below read the
-    third call, so its step clock must have continued across the calls."""
+    """Each ablation switch; "off" also feeds env 1 a NaN chunk and draws the sampler's noise once per
+    episode (``noise="episode"``), "phi1" draws it fresh at every inference (φ_pred shows the draw), "detect"
+    runs a sensor that drops out. "phi1" runs its 9 steps as three jitted calls of 3 (steps_per_call): the
+    step-8 checks below read the third call, so its step clock must have continued across the calls."""
     task = NanFTPeel(PEEL.cfg) if switch == "detect" else PEEL
     if switch == "off":
-        trained = trained._replace(params={"chunk": trained.params["chunk"].at[1, 0, 0].set(jnp.nan)})
+        trained = trained._replace(params={"chunk": trained.params["chunk"].at[1, 0, 0].set(jnp.nan),
+                                           "phi_from_key": jnp.zeros(())})
+    if switch == "phi1":
+        trained = trained._replace(params=dict(trained.params, phi_from_key=jnp.zeros(())))
     keys = episode_keys(1, 2)
     cfg = EvalConfig(episodes=2, batch=2, max_steps=9, video_episodes=0, reactive=reactive_config(switch),
-                     steps_per_call=3 if switch == "phi1" else None)
+                     steps_per_call=3 if switch == "phi1" else None, noise="episode" if switch == "off" else "fresh")
     out = jax.device_get(make_closed_loop(task, trained, cfg)(keys))
     traj, metrics = out["trajectory"], out["metrics"]
     assert all(np.all(np.isfinite(v)) for v in metrics.values())
@@ -198,9 +207,14 @@ def test_reactive_switches(trained, switch):
         assert traj["valid"][0].all() and not traj["valid"][1].any()
         home = np.asarray(reset_peel(jax.random.split(keys[1])[0]).prev_target)
         np.testing.assert_allclose(traj["action"][1], np.broadcast_to(home, (9, 10)), atol=1e-6)
+        # one noise draw per episode: the inference at step 8 started from the same x_T as the one at step 0
+        assert 0.0 < traj["phi_pred"][0, 0] < 0.5 and traj["phi_pred"][0, 8] == traj["phi_pred"][0, 0]
     if switch == "phi1":
         assert np.flatnonzero(traj["inferred"]).tolist() == [0, 8]
         assert np.all(traj["phi"] == 1.0) and traj["use_contact"].all()
+        # fresh noise: each inference draws its own x_T (per env)
+        pred = traj["phi_pred"]
+        assert pred[0, 0] != pred[0, 8] and pred[1, 8] != pred[0, 8] and np.all((pred >= 0) & (pred < 0.5))
         # φ = 1 with a weak contact (tared |F| < 8 N, |τ| < 5 N·m at the inference step) shifts the chunk
         assert traj["shifted"][:, 0].all()  # at step 0 the tared reset reading is ~0 N: weak
         weak8 = (traj["force_norm"][:, 7] < 8.0) & (traj["torque_norm"][:, 7] < 5.0)
@@ -222,6 +236,28 @@ def test_clear_errors(trained):
         make_eval_task(trained, EvalConfig(disturbance="move"))
     with pytest.raises(ValueError, match="unknown reactive switch"):
         reactive_config("sometimes")
+    with pytest.raises(ValueError, match="unknown mode 'median'"):
+        reactive_config("on", ensemble="median")
+    with pytest.raises(ValueError, match="inference_every must be >= 1"):
+        reactive_config("on", inference_every=0)
+    assert reactive_config("off", inference_every=2, ensemble="avg") == ReactiveConfig(
+        mode="no_reactive", inference_every=2, ensemble=EnsembleConfig(mode="avg"))
+    assert reactive_config("on") == ReactiveConfig()  # no overrides: the authors' constants
+    with pytest.raises(ValueError, match="EvalConfig.noise: unknown 'sometimes'"):
+        EvalConfig(noise="sometimes")
+
+
+def test_inference_keys_fresh_or_once_per_episode():
+    policy_key = jax.random.PRNGKey(5)
+    fresh = [inference_keys(policy_key, t, "fresh") for t in (0, 8, 16)]
+    once = [inference_keys(policy_key, t, "episode") for t in (0, 8, 16)]
+    for keys in (fresh, once):  # the observation's key (point-cloud subsampling) is new at every inference
+        assert len({tuple(np.asarray(k[0]).tolist()) for k in keys}) == 3
+    assert len({tuple(np.asarray(k[1]).tolist()) for k in fresh}) == 3
+    assert len({tuple(np.asarray(k[1]).tolist()) for k in once}) == 1
+    np.testing.assert_array_equal(fresh[1][0], once[1][0])  # "episode" changes the sampler's key alone
+    assert not np.array_equal(once[0][1], fresh[0][1])
+    assert not np.array_equal(once[0][1], once[0][0])
     with pytest.raises(ValueError, match="disturbance"):
         EvalConfig(disturbance="earthquake")
     with pytest.raises(ValueError, match="episodes and batch"):

@@ -27,15 +27,19 @@ def run_dir(tmp_path_factory):
 
 def test_cli_writes_metrics_video_and_plot(run_dir, tmp_path, capsys):
     out = str(tmp_path / "eval")
+    # a policy call every 4 steps (not the default 8) and the newest chunk alone (not the ACT weights)
     code = rollout.main(["--ckpt", run_dir, "--episodes", "3", "--batch", "2", "--max-steps", "9", "--videos", "1",
-                         "--out", out, "--quiet"])
+                         "--inference-every", "4", "--ensemble", "new", "--out", out, "--quiet"])
     assert code == 0
     printed = capsys.readouterr().out
     assert "95 % CI" in printed and "episodes/s" in printed
     with open(os.path.join(out, "metrics.json")) as f:
         result = json.load(f)
     assert result["task"] == "peel" and result["policy"] == "foar" and result["train_step"] == 3
-    assert result["num_steps"] == 9 and result["inferences_per_episode"] == 2
+    assert result["num_steps"] == 9 and result["inferences_per_episode"] == 3  # steps 0, 4 and 8
+    reactive = result["eval_config"]["reactive"]
+    assert reactive["inference_every"] == 4 and reactive["ensemble"]["mode"] == "new"
+    assert reactive["ensemble"]["k"] == 0.01 and reactive["mode"] == "reactive"  # the rest stays the authors'
     assert result["per_episode_diagnostics"] == {}  # peel has none; wipe reports grasp_height
     for name in ("score", "asr_grasp", "asr_peel", "success", "ft_fault"):
         values = result["per_episode"][name]
@@ -49,7 +53,7 @@ def test_cli_writes_metrics_video_and_plot(run_dir, tmp_path, capsys):
     video = os.path.join(out, result["files"]["video_0"])
     assert video.endswith((".mp4", ".gif")) and os.path.getsize(video) > 0
     import imageio.v2 as imageio
-    assert len(imageio.mimread(video)) == 2  # one frame per inference step
+    assert len(imageio.mimread(video)) == 3  # one frame per inference step
     assert os.path.getsize(os.path.join(out, "episode0.png")) > 0
     assert not [n for n in os.listdir(out) if n.startswith(".")], "no temporary files left behind"
 
@@ -77,8 +81,12 @@ def test_cli_default_needs_a_latest_run(tmp_path, monkeypatch, capsys):
     assert rollout.main(["--quiet"]) == 2
     assert "no LATEST file" in capsys.readouterr().err
     for argv, message in [(["--episodes", "0"], "--episodes must be >= 1"),
-                          (["--steps-per-call", "0"], "--steps-per-call must be >= 1")]:
+                          (["--steps-per-call", "0"], "--steps-per-call must be >= 1"),
+                          (["--inference-every", "0"], "--inference-every must be >= 1"),
+                          (["--ensemble", "median"], "invalid choice: 'median'")]:
         with pytest.raises(SystemExit):
             rollout.parse_args(argv)
         assert message in capsys.readouterr().err
     assert rollout.parse_args(["--steps-per-call", "5"]).steps_per_call == 5
+    defaults = rollout.parse_args([])
+    assert defaults.inference_every is None and defaults.ensemble is None  # the authors' 8 and "act"

@@ -7,6 +7,7 @@ import os
 import shutil
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -114,6 +115,76 @@ def test_obs_mode_must_agree(tmp_path):
     assert resolved.pipeline.obs == "state" and resolved.policy.state_dim == sim.make(TASK).state_dim
     with pytest.raises(ValueError, match="spatial augmentation"):
         train_loop.resolve_configs(dataclasses.replace(cfg, obs="state"), ["pipeline.augment.spatial=True"])
+
+
+def test_state_augmentation_moves_scene_chunk_and_ft_together(state_runs):
+    """On the demos: with the scene motion on, the state's tool moves (by at most the ranges), while the
+    chunk seen from the tool's reset frame, the TCP's relative positions and |F| stay what they were."""
+    from foarjax.data.normalize import compute_state_stats, fixed_norm_stats, unnormalize_actions
+    from foarjax.data.pipeline import PipelineConfig, make_batch_sampler
+    from foarjax.data.augment import AugmentConfig
+    from foarjax.data import load_to_device
+    from foarjax.common.geometry import rotation_6d_to_matrix
+
+    tmp, _, _ = state_runs
+    arrays = load_to_device(open_dataset(str(tmp / "data")))
+    stats = dict(fixed_norm_stats(), **compute_state_stats(np.asarray(arrays["state"])))
+    layout = sim.make(TASK).state_layout()
+    plain = PipelineConfig(obs="state")
+    moved = dataclasses.replace(plain, augment=AugmentConfig(spatial=False, state_translation=0.04,
+                                                             state_yaw_deg=20.0))
+    with pytest.raises(ValueError, match="needs the task's state layout"):
+        make_batch_sampler(arrays, moved, stats)
+    frames = jnp.arange(8)
+    key = jax.random.PRNGKey(4)
+    a, _ = make_batch_sampler(arrays, plain, stats).gather(key, frames)
+    b, _ = make_batch_sampler(arrays, moved, stats, state_layout=layout).gather(key, frames)
+    low, high = np.asarray(stats["state_min"]), np.asarray(stats["state_max"])
+    cam = np.asarray(arrays["cam_to_world"])[0]  # two demos; frames 0-7 are all in the first
+
+    def seen_from_tool(batch):
+        state = (np.asarray(batch["state"], np.float64) + 1) / 2 * (high - low) + low
+        chunk = np.asarray(unnormalize_actions(batch["action"], stats), np.float64)
+        world = chunk[..., :3] @ cam[:3, :3].T + cam[:3, 3]
+        tool_rot = np.asarray(rotation_6d_to_matrix(jnp.asarray(state[:, 13:19])), np.float64)
+        return state, np.einsum("bji,btj->bti", tool_rot, world - state[:, None, 10:13])
+
+    state_a, rel_a = seen_from_tool(a)
+    state_b, rel_b = seen_from_tool(b)
+    shift = np.linalg.norm(state_b[:, 10:12] - state_a[:, 10:12], axis=-1)
+    assert np.all(shift <= 0.04 * np.sqrt(2) + 1e-5) and shift.max() > 0.005  # the tool moved
+    np.testing.assert_allclose(state_b[:, 12], state_a[:, 12], atol=1e-5)  # on the same table
+    np.testing.assert_allclose(rel_b, rel_a, atol=2e-4)  # the chunk moved with the scene
+    np.testing.assert_allclose(state_b[:, 28:34], state_a[:, 28:34], atol=1e-4)  # TCP relative to tool, board
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(b["ft"])[..., :3], axis=-1),
+                               np.linalg.norm(np.asarray(a["ft"])[..., :3], axis=-1), atol=1e-5)
+    assert not np.allclose(np.asarray(b["ft"]), np.asarray(a["ft"]), atol=1e-3)  # turned with the scene
+
+
+def test_state_augmentation_gets_the_tasks_layout_in_training(state_runs, monkeypatch):
+    """`--pipeline.augment.state_translation=...` reaches the sampler with the task's state layout."""
+    from foarjax.data import pipeline
+
+    tmp, _, _ = state_runs
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def record(arrays, cfg, norm_stats, *, state_layout=None):
+        seen.update(cfg=cfg, layout=state_layout)
+        raise Stop
+
+    monkeypatch.setattr(pipeline, "make_batch_sampler", record)
+    cfg = train_loop.RunConfig(task=TASK, policy="rise", preset="tiny", obs="state", steps=1,
+                               data_dir=str(tmp / "data"), out_dir=str(tmp / "runs" / "aug"))
+    overrides = ["pipeline.augment.state_translation=0.03", "pipeline.augment.state_yaw_deg=15"]
+    with pytest.raises(Stop):
+        train_loop.train(train_loop.resolve_configs(cfg, overrides), progress=False, log=lambda *_: None)
+    assert seen["cfg"].augment.state_translation == 0.03 and seen["cfg"].augment.state_yaw_deg == 15.0
+    assert seen["layout"] == sim.make(TASK).state_layout()
+    with pytest.raises(ValueError, match="point clouds move with augment.spatial"):
+        train_loop.resolve_configs(train_loop.RunConfig(task=TASK, policy="rise", preset="tiny"), overrides)
 
 
 def test_learning_curve_over_the_checkpoints(state_runs, tmp_path):

@@ -199,9 +199,10 @@ M = {
   "tare_thresholds": "subtract the reset reading before Algorithm 1's force/torque thresholds (`--no-tare` turns it off)",
   "record_ft": "also return every camera-frame F/T sample",
   "steps_per_call": "control steps per jitted call (`--steps-per-call`; None: the whole episode in one call)",
+  "noise": "the DDIM chain's x_T: `fresh` at every inference, or `episode`, one draw reused all episode (`--noise`)",
  },
  "ReactiveConfig": {
-  "inference_every": "N_inference: control steps between policy calls",
+  "inference_every": "N_inference: control steps between policy calls (`--inference-every`)",
   "phi_threshold": "δ_φ: below it the chunk goes to the non-contact buffer",
   "force_threshold": "δ_f on the latest \\|F\\|, N",
   "torque_threshold": "δ_τ on the latest \\|τ\\|, N·m",
@@ -214,7 +215,7 @@ M = {
   "horizon": "chunk length T_a, 10 Hz steps",
   "action_dim": "action size (xyz + 6-D rotation + width)",
   "k": "decay of the `act` weights exp(−k · age) per step of age (newer chunks weigh more)",
-  "mode": "`act` (weighted), `new` (newest chunk only), `old` (oldest only) or `avg` (plain mean)",
+  "mode": "`act` (weighted), `new` (newest chunk only), `old` (oldest only) or `avg` (plain mean); `--ensemble`",
  },
 }
 

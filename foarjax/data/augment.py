@@ -7,6 +7,13 @@ R = Rz·Ry·Rx. Points and target positions map as p' = R (p - c) + c + t with c
 ``rotate_about="origin"``). Target orientations map as M' = R M; forces and torques, being free
 vectors, get R only.
 
+State observations (``PipelineConfig.obs="state"``): the whole scene moves rigidly in the world frame,
+a yaw about the world's vertical axis through the tool's reset position, U[-state_yaw_deg, state_yaw_deg],
+then a horizontal shift, U[-state_translation, state_translation] m in x and y (no tilt: gravity stays
+vertical; no vertical shift: the table stays where it is). Every world position and orientation in the
+state moves with it (``STATE_PART_KINDS``), the TCP's position relative to the tool and objects does not;
+the camera-frame action chunk and F/T history get the same motion expressed in the camera frame.
+
 Colour (torchvision ColorJitter(0.4, 0.4, 0.2, 0.1) applied with probability 0.2): brightness,
 contrast, saturation and hue factors drawn per sample and applied in that fixed order (torchvision
 permutes the order randomly); the pipeline jitters the full-resolution frame once, so the points'
@@ -32,6 +39,8 @@ class AugmentConfig:
     translation: float = 0.2
     rotation_deg: float = 30.0
     rotate_about: Literal["centroid", "origin"] = "centroid"
+    state_translation: float = 0.0
+    state_yaw_deg: float = 0.0
     color: bool = True
     color_prob: float = 0.2
     brightness: float = 0.4
@@ -45,6 +54,23 @@ class AugmentConfig:
                              "known: ['centroid', 'origin']")
         if not 0.0 <= self.hue <= 0.5:
             raise ValueError(f"AugmentConfig.hue must be in [0, 0.5], got {self.hue}")
+        if not (self.state_translation >= 0.0 and 0.0 <= self.state_yaw_deg <= 180.0):
+            raise ValueError(f"AugmentConfig: state_translation must be >= 0 m and state_yaw_deg in [0, 180], got "
+                             f"{self.state_translation}, {self.state_yaw_deg}")
+
+    @property
+    def state_motion(self) -> bool:
+        """Whether state observations are augmented (either range above zero)."""
+        return self.state_translation > 0.0 or self.state_yaw_deg > 0.0
+
+
+# How each part of a task's state observation (``Task.state_layout`` in foarjax.sim) moves when the whole
+# scene moves rigidly: world positions and orientations move, the finger opening, the TCP's position in
+# the tool's and objects' frames and the coarse progress do not.
+STATE_PART_KINDS = {"tcp_pos": "position", "tcp_rot6d": "rotation", "gripper_width": "invariant",
+                    "tool_pos_at_reset": "position", "tool_rot6d_at_reset": "rotation", "object_pos": "position",
+                    "object_rot6d": "rotation", "tcp_in_tool_at_reset": "invariant",
+                    "tcp_in_objects": "invariant", "coarse_progress": "invariant"}
 
 
 def sample_rigid(key: jax.Array, batch: int, cfg: AugmentConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -56,6 +82,68 @@ def sample_rigid(key: jax.Array, batch: int, cfg: AugmentConfig) -> tuple[jnp.nd
     limit = jnp.deg2rad(cfg.rotation_deg)
     angles = jax.random.uniform(key_r, (batch, 3), minval=-limit, maxval=limit)
     return euler_to_matrix(angles), trans
+
+
+def sample_yaw_shift(key: jax.Array, batch: int, cfg: AugmentConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Random world-frame scene motion of a state observation: (yaw rotation (B, 3, 3), horizontal
+    translation (B, 3) m, z = 0); identity when ``cfg.state_motion`` is off."""
+    if not cfg.state_motion:
+        return jnp.broadcast_to(jnp.eye(3), (batch, 3, 3)), jnp.zeros((batch, 3))
+    key_t, key_r = jax.random.split(key)
+    shift = jax.random.uniform(key_t, (batch, 2), minval=-cfg.state_translation, maxval=cfg.state_translation)
+    limit = jnp.deg2rad(cfg.state_yaw_deg)
+    yaw = jax.random.uniform(key_r, (batch,), minval=-limit, maxval=limit)
+    angles = jnp.stack([jnp.zeros_like(yaw), jnp.zeros_like(yaw), yaw], axis=-1)
+    return euler_to_matrix(angles), jnp.concatenate([shift, jnp.zeros((batch, 1))], axis=-1)
+
+
+def check_state_layout(layout, state_dim: int) -> tuple[tuple[str, int], ...]:
+    """The layout as a hashable tuple, after checking that its parts are known and fill ``state_dim``."""
+    layout = tuple((str(name), int(size)) for name, size in layout)
+    unknown = [name for name, _ in layout if name not in STATE_PART_KINDS]
+    if unknown:
+        raise ValueError(f"state augmentation: unknown state part(s) {unknown}; known: {list(STATE_PART_KINDS)}")
+    if sum(size for _, size in layout) != state_dim:
+        raise ValueError(f"state augmentation: the layout fills {sum(s for _, s in layout)} entries, the dataset's "
+                         f"state has {state_dim}: pass the layout of the task that made the dataset")
+    return layout
+
+
+def state_part(state: jnp.ndarray, layout, name: str) -> jnp.ndarray:
+    """(B, size) the entries of part ``name`` of (B, D) states laid out as ``layout``."""
+    start = 0
+    for part, size in layout:
+        if part == name:
+            return state[:, start:start + size]
+        start += size
+    raise ValueError(f"state part {name!r} not in the layout {[p for p, _ in layout]}")
+
+
+def augment_state(rot: jnp.ndarray, trans: jnp.ndarray, center: jnp.ndarray, state: jnp.ndarray,
+                  layout) -> jnp.ndarray:
+    """(B, D) world-frame states -> the states of the scene moved by p' = R (p - c) + c + t: positions
+    rigidly, orientations M' = R M (6-D rows), invariant parts kept (``STATE_PART_KINDS``)."""
+    parts, start = [], 0
+    for name, size in layout:
+        block = state[:, start:start + size]
+        start += size
+        kind = STATE_PART_KINDS[name]
+        if kind == "position":
+            block = transform_positions(rot, trans, center, block.reshape(-1, size // 3, 3)).reshape(-1, size)
+        elif kind == "rotation":
+            mats = rotation_6d_to_matrix(block.reshape(-1, size // 6, 6))
+            block = matrix_to_rotation_6d(jnp.einsum("bij,bkjl->bkil", rot, mats)).reshape(-1, size)
+        parts.append(block)
+    return jnp.concatenate(parts, axis=-1)
+
+
+def world_motion_in_camera(rot: jnp.ndarray, trans: jnp.ndarray, center: jnp.ndarray,
+                           cam_to_world: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """A world-frame motion (R, t about c) as the same motion of camera-frame coordinates: (R_c^T R R_c,
+    R_c^T t, R_c^T (c - p_c)) for cam_to_world (B, 4, 4) = [R_c | p_c]."""
+    r_c, p_c = cam_to_world[:, :3, :3], cam_to_world[:, :3, 3]
+    rot_cam = jnp.einsum("bji,bjk,bkl->bil", r_c, rot, r_c)
+    return rot_cam, jnp.einsum("bji,bj->bi", r_c, trans), jnp.einsum("bji,bj->bi", r_c, center - p_c)
 
 
 def cloud_centroid(points: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:

@@ -28,8 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from foarjax.common.checks import check_array
-from foarjax.data.augment import (AugmentConfig, augment_actions, augment_ft, color_jitter, rotation_center,
-                                  sample_rigid, transform_positions)
+from foarjax.data.augment import (AugmentConfig, augment_actions, augment_ft, augment_state, check_state_layout,
+                                  color_jitter, rotation_center, sample_rigid, sample_yaw_shift, state_part,
+                                  transform_positions, world_motion_in_camera)
 from foarjax.data.labels import frame_ft_indices, future_contact_labels
 from foarjax.data.normalize import check_norm_stats, normalize_actions, normalize_ft, normalize_state
 from foarjax.common.camera import depth_to_points
@@ -55,7 +56,8 @@ class PipelineConfig:
     the mean of each episode's first ``contact_tare_s`` (sensor bias + gripper weight, arm at rest), as
     the evaluation tares its thresholds; False: the raw reading; augment: see ``AugmentConfig``.
     obs: "pointcloud" (clouds and the predictor's image from RGB-D) or "state" (the dataset's ``state``
-    field, normalized by the norm stats' state range; no images, no spatial augmentation).
+    field, normalized by the norm stats' state range; no images; ``augment.spatial`` is refused, the
+    scene motion of ``augment.state_translation`` / ``augment.state_yaw_deg`` takes its place).
     """
 
     image_size: int = 224
@@ -91,6 +93,9 @@ class PipelineConfig:
         if self.obs == "state" and self.augment.spatial:
             raise ValueError("PipelineConfig: spatial augmentation moves point clouds and cannot move a state "
                              "observation; set pipeline.augment.spatial=False with obs='state'")
+        if self.obs != "state" and self.augment.state_motion:
+            raise ValueError("PipelineConfig: augment.state_translation / state_yaw_deg move state observations; "
+                             "point clouds move with augment.spatial")
         if self.crop_frame not in ("world", "camera"):
             raise ValueError(f"PipelineConfig.crop_frame: unknown {self.crop_frame!r}; known: ['world', 'camera']")
         if any(lo >= hi for lo, hi in zip(self.crop_min, self.crop_max)):
@@ -195,14 +200,22 @@ class BatchSampler:
         return self.sample(key, batch_size)
 
 
-def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> BatchSampler:
+def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict, *,
+                       state_layout=None) -> BatchSampler:
     """Factory over a loaded dataset (``foarjax.data.reader.load_to_device`` with rgb and depth).
 
     arrays: the flat fields (rgb, depth, action, ft, ft_time, ft_sensor_quat), ``episode_ends`` and
     ``ft_episode_ends`` (cumulative ends), and per-episode ``intrinsics`` and ``cam_to_world``.
     Per-dataset tables (F/T in the camera frame, step -> F/T sample, contact labels) are built here once.
+    state_layout: the task's ``Task.state_layout()``, needed only to augment state observations.
     """
     _check_dataset(arrays, cfg)
+    layout = None
+    if cfg.obs == "state" and cfg.augment.state_motion:
+        if state_layout is None:
+            raise ValueError("make_batch_sampler: augmenting state observations needs the task's state layout: "
+                             "pass state_layout=foarjax.sim.make(task).state_layout()")
+        layout = check_state_layout(state_layout, int(arrays["state"].shape[1]))
     check_norm_stats(norm_stats)
     if cfg.obs == "state" and "state_min" not in norm_stats:
         raise ValueError("make_batch_sampler: obs='state' needs the state range in the norm stats "
@@ -243,8 +256,8 @@ def make_batch_sampler(arrays: dict, cfg: PipelineConfig, norm_stats: dict) -> B
     else:
         data.update(rgb=arrays["rgb"], depth=arrays["depth"], intrinsics=jnp.asarray(arrays["intrinsics"], jnp.float32))
     # The dataset travels as an argument, not as closed-over constants that jit would embed in the program.
-    gather_jit = jax.jit(functools.partial(_gather, cfg=cfg, norm_stats=norm_stats))
-    sample_jit = jax.jit(functools.partial(_sample, cfg=cfg, norm_stats=norm_stats), static_argnums=2)
+    gather_jit = jax.jit(functools.partial(_gather, cfg=cfg, norm_stats=norm_stats, layout=layout))
+    sample_jit = jax.jit(functools.partial(_sample, cfg=cfg, norm_stats=norm_stats, layout=layout), static_argnums=2)
     return BatchSampler(sample=functools.partial(sample_jit, data), gather=functools.partial(gather_jit, data),
                         sample_from=sample_jit, data=data, valid_frames=tables["valid_frames"], contact_labels=tables["labels"])
 
@@ -279,7 +292,8 @@ def _episode_labels(ft: np.ndarray, ft_time: np.ndarray, starts, ends, ft_starts
             [label[e, :n] for e, n in enumerate(steps)])
 
 
-def _gather(data: dict, key: jax.Array, frame_index: jnp.ndarray, *, cfg: PipelineConfig, norm_stats: dict):
+def _gather(data: dict, key: jax.Array, frame_index: jnp.ndarray, *, cfg: PipelineConfig, norm_stats: dict,
+            layout=None):
     key_jitter, key_rigid, key_points = jax.random.split(key, 3)
     batch = frame_index.shape[0]
     episode = data["episode"][frame_index]
@@ -289,7 +303,15 @@ def _gather(data: dict, key: jax.Array, frame_index: jnp.ndarray, *, cfg: Pipeli
     ft_index = jnp.maximum(data["frame_ft"][frame_index][:, None] + offsets_ft, data["ft_start"][episode][:, None])
     ft = data["ft_camera"][ft_index]  # (B, T_o, 6) camera frame, N and N·m
     if cfg.obs == "state":
-        out = {"state": normalize_state(data["state"][frame_index], norm_stats), "ft": normalize_ft(ft, norm_stats),
+        state = data["state"][frame_index]
+        if layout is not None:  # the whole scene moves: state, chunk and F/T together (foarjax.data.augment)
+            rot, trans = sample_yaw_shift(key_rigid, batch, cfg.augment)
+            center = state_part(state, layout, "tool_pos_at_reset")
+            state = augment_state(rot, trans, center, state, layout)
+            rot_cam, trans_cam, center_cam = world_motion_in_camera(rot, trans, center, data["cam_to_world"][episode])
+            actions = augment_actions(rot_cam, trans_cam, center_cam, actions)
+            ft = augment_ft(rot_cam, ft)
+        out = {"state": normalize_state(state, norm_stats), "ft": normalize_ft(ft, norm_stats),
                "action": normalize_actions(actions, norm_stats), "contact": data["labels"][frame_index]}
         return out, _batch_metrics(out["action"], frame_index)
 
@@ -322,7 +344,7 @@ def _batch_metrics(actions: jnp.ndarray, frame_index: jnp.ndarray, points: jnp.n
             "frame_index": frame_index}
 
 
-def _sample(data: dict, key: jax.Array, batch_size: int, *, cfg: PipelineConfig, norm_stats: dict):
+def _sample(data: dict, key: jax.Array, batch_size: int, *, cfg: PipelineConfig, norm_stats: dict, layout=None):
     key_index, key_rest = jax.random.split(key)
     pick = jax.random.randint(key_index, (batch_size,), 0, data["valid_frames"].shape[0])
-    return _gather(data, key_rest, data["valid_frames"][pick], cfg=cfg, norm_stats=norm_stats)
+    return _gather(data, key_rest, data["valid_frames"][pick], cfg=cfg, norm_stats=norm_stats, layout=layout)

@@ -40,13 +40,15 @@ import numpy as np
 
 from foarjax.common.chunked_loop import ChunkedLoop
 from foarjax.common.disturbances import DISTURBANCES
-from foarjax.control import Controller, ReactiveConfig, init_controller, should_infer
+from foarjax.control import Controller, EnsembleConfig, ReactiveConfig, init_controller, should_infer
 from foarjax.evaluation.interface import (FTHistory, act, chunk_to_world, fill_nonfinite,  # noqa: F401
                                           init_ft_history, next_target, observe, push_ft_history, start_ft,
                                           update_ft, world_to_chunk)
 
 REACTIVE_SWITCHES = {"on": "reactive", "off": "no_reactive", "phi1": "force_phi_one", "detect": "detect"}
 _POLICY_KEY_SALT = 0x51A7
+_EPISODE_NOISE_SALT = 0xE915
+NOISE_MODES = ("fresh", "episode")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +62,10 @@ class EvalConfig:
     RGB frames (at inference steps, what the policy saw) are returned. inference_dtype: the policy's
     compute dtype at evaluation (None: the trained one). tare_thresholds: subtract the reset reading
     before Algorithm 1's force/torque thresholds. record_ft: also return every camera-frame F/T sample.
-    steps_per_call: control steps per jitted call (None: the whole episode in one call).
+    steps_per_call: control steps per jitted call (None: the whole episode in one call). noise: the
+    diffusion head's x_T at each inference, "fresh" (a new draw every time, the authors') or "episode" (one
+    draw per episode, reused at every inference: DDIM is deterministic given x_T, so consecutive chunks keep
+    to one mode of a multimodal demonstration set instead of switching between modes).
     """
 
     episodes: int = 4
@@ -74,6 +79,7 @@ class EvalConfig:
     tare_thresholds: bool = True
     record_ft: bool = False
     steps_per_call: Optional[int] = None
+    noise: Literal[NOISE_MODES] = "fresh"
 
     def __post_init__(self):
         if self.episodes < 1 or self.batch < 1:
@@ -86,16 +92,34 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.steps_per_call must be >= 1 or None, got {self.steps_per_call}")
         if self.video_episodes < 0:
             raise ValueError(f"EvalConfig.video_episodes must be >= 0, got {self.video_episodes}")
+        if self.noise not in NOISE_MODES:
+            raise ValueError(f"EvalConfig.noise: unknown {self.noise!r}; known: {list(NOISE_MODES)}")
         if self.inference_dtype not in (None, "float32", "bfloat16"):
             raise ValueError(f"EvalConfig.inference_dtype must be None, 'float32' or 'bfloat16', "
                              f"got {self.inference_dtype!r}")
 
 
-def reactive_config(switch: str, **overrides) -> ReactiveConfig:
-    """The ``ReactiveConfig`` of a CLI switch ("on", "off", "phi1", "detect")."""
+def reactive_config(switch: str, *, inference_every: Optional[int] = None, ensemble: Optional[str] = None,
+                    **overrides) -> ReactiveConfig:
+    """The ``ReactiveConfig`` of a CLI switch ("on", "off", "phi1", "detect"); ``inference_every`` and the
+    ensemble's ``mode`` ("act", "new", "old", "avg") replace the authors' defaults where given."""
     if switch not in REACTIVE_SWITCHES:
         raise ValueError(f"unknown reactive switch {switch!r}; known: {list(REACTIVE_SWITCHES)}")
+    if inference_every is not None:
+        overrides["inference_every"] = inference_every
+    if ensemble is not None:
+        overrides["ensemble"] = dataclasses.replace(overrides.get("ensemble", EnsembleConfig()), mode=ensemble)
     return ReactiveConfig(mode=REACTIVE_SWITCHES[switch], **overrides)
+
+
+def inference_keys(policy_key: jax.Array, t, noise: str) -> tuple[jax.Array, jax.Array]:
+    """(key_obs, key_sample) of the inference at control step ``t``: the observation's key (point-cloud
+    subsampling) is new at every step; the sampler's is too with ``noise="fresh"``, and the same at every
+    step of the episode with ``noise="episode"``."""
+    key_obs, key_sample = jax.random.split(jax.random.fold_in(policy_key, t))
+    if noise == "episode":
+        key_sample = jax.random.fold_in(policy_key, _EPISODE_NOISE_SALT)
+    return key_obs, key_sample
 
 
 def episode_keys(seed: int, episodes: int) -> jnp.ndarray:
@@ -207,7 +231,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> ClosedLoop:
     history_len = policy_cfg.ft_history
 
     def infer(carry: LoopCarry, t, weights, render_keys, policy_key):
-        key_obs, key_sample = jax.random.split(jax.random.fold_in(policy_key, t))
+        key_obs, key_sample = inference_keys(policy_key, t, eval_cfg.noise)
         seen = observe(task, trained, carry.states, carry.ft,
                        jax.vmap(lambda k: jax.random.fold_in(k, t))(render_keys), key_obs)
         phi, chunk = sample(weights[0], weights[1], seen.obs, key_sample)

@@ -49,7 +49,12 @@ def make_loop_functions(cfgs, policy, dataset, norm_stats: dict, mesh, *, phase=
     wanted = STATE_LOOP_FIELDS if cfgs.pipeline.obs == "state" else LOOP_FIELDS
     device_data = load_to_device(dataset, [f for f in dataset.fields if f in wanted])
     phase("upload_s")
-    sampler = make_batch_sampler(device_data, cfgs.pipeline, norm_stats)
+    layout = None
+    if cfgs.pipeline.obs == "state" and cfgs.pipeline.augment.state_motion:
+        from foarjax import sim
+
+        layout = sim.make(cfgs.run.task).state_layout()
+    sampler = make_batch_sampler(device_data, cfgs.pipeline, norm_stats, state_layout=layout)
     sample_batch, sampler_data = make_sampler_step(
         sampler, mesh, cfgs.train.batch_size, jax.random.fold_in(jax.random.PRNGKey(cfgs.train.seed), DATA_KEY_SALT))
     # The schedule's length is an argument, so that fitting it (train_fit) needs no second compilation.
