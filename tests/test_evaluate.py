@@ -245,6 +245,16 @@ def test_clear_errors(trained):
     assert reactive_config("on") == ReactiveConfig()  # no overrides: the authors' constants
     with pytest.raises(ValueError, match="EvalConfig.noise: unknown 'sometimes'"):
         EvalConfig(noise="sometimes")
+    with pytest.raises(ValueError, match="disturbance"):
+        EvalConfig(disturbance="earthquake")
+    with pytest.raises(ValueError, match="episodes and batch"):
+        EvalConfig(episodes=0)
+    with pytest.raises(ValueError, match="must match the policy"):
+        make_closed_loop(PEEL, trained, EvalConfig(reactive=ReactiveConfig(
+            ensemble=dataclasses.replace(ReactiveConfig().ensemble, action_dim=7))))
+    run = make_closed_loop(PEEL, trained, EvalConfig(max_steps=1))
+    with pytest.raises(ValueError, match="keys: expected shape"):
+        run(jnp.zeros((2, 3), jnp.uint32))
 
 
 def test_inference_keys_fresh_or_once_per_episode():
@@ -258,13 +268,3 @@ def test_inference_keys_fresh_or_once_per_episode():
     np.testing.assert_array_equal(fresh[1][0], once[1][0])  # "episode" changes the sampler's key alone
     assert not np.array_equal(once[0][1], fresh[0][1])
     assert not np.array_equal(once[0][1], once[0][0])
-    with pytest.raises(ValueError, match="disturbance"):
-        EvalConfig(disturbance="earthquake")
-    with pytest.raises(ValueError, match="episodes and batch"):
-        EvalConfig(episodes=0)
-    with pytest.raises(ValueError, match="must match the policy"):
-        make_closed_loop(PEEL, trained, EvalConfig(reactive=ReactiveConfig(
-            ensemble=dataclasses.replace(ReactiveConfig().ensemble, action_dim=7))))
-    run = make_closed_loop(PEEL, trained, EvalConfig(max_steps=1))
-    with pytest.raises(ValueError, match="keys: expected shape"):
-        run(jnp.zeros((2, 3), jnp.uint32))
