@@ -180,6 +180,8 @@ M = {
   "translation": "translation range, ± m per axis",
   "rotation_deg": "rotation range, ± degrees per axis",
   "rotate_about": "rotate about the cloud's `centroid` or the camera `origin`",
+  "state_translation": "state observations: the whole scene's horizontal shift, U[-d, d] m in world x and y (0: off)",
+  "state_yaw_deg": "state observations: the whole scene's yaw about the tool's reset position, U[-a, a] degrees (0: off)",
   "color": "colour jitter on",
   "color_prob": "probability of colour jitter per sample",
   "brightness": "brightness jitter range",
