@@ -99,6 +99,17 @@ def test_chunk_errors_match_numpy():
     np.testing.assert_allclose(np.asarray(got["height_first_mm"]), want, rtol=1e-4, atol=1e-3)
 
 
+def test_evaluation_pipeline_turns_every_augmentation_off():
+    from foarjax.data.augment import AugmentConfig
+
+    trained = PipelineConfig(obs="state", augment=AugmentConfig(spatial=False, state_translation=0.04,
+                                                                state_yaw_deg=20.0))
+    seen = open_loop.evaluation_pipeline(trained).augment
+    assert not (seen.spatial or seen.color or seen.state_motion)
+    clouds = open_loop.evaluation_pipeline(PipelineConfig(augment=AugmentConfig())).augment
+    assert not (clouds.spatial or clouds.color or clouds.state_motion)
+
+
 def test_spread_frames():
     np.testing.assert_array_equal(open_loop.spread_frames(np.arange(10), 4), [0, 3, 6, 9])
     np.testing.assert_array_equal(open_loop.spread_frames(np.arange(3), 50), [0, 1, 2])

@@ -32,7 +32,8 @@ def chunk_errors(pred, true, up=None) -> dict:
 
 def evaluation_pipeline(pipeline_cfg):
     """The training pipeline with augmentation off (observations as the policy sees them closed loop)."""
-    aug = dataclasses.replace(pipeline_cfg.augment, spatial=False, color=False)
+    aug = dataclasses.replace(pipeline_cfg.augment, spatial=False, color=False, state_translation=0.0,
+                              state_yaw_deg=0.0)
     return dataclasses.replace(pipeline_cfg, augment=aug)
 
 
