@@ -65,7 +65,8 @@ class EvalConfig:
     steps_per_call: control steps per jitted call (None: the whole episode in one call). noise: the
     diffusion head's x_T at each inference, "fresh" (a new draw every time, the authors') or "episode" (one
     draw per episode, reused at every inference: DDIM is deterministic given x_T, so consecutive chunks keep
-    to one mode of a multimodal demonstration set instead of switching between modes).
+    to one mode of a multimodal demonstration set instead of switching between modes; on wipe it scored
+    lower, docs/results.md).
     """
 
     episodes: int = 4
