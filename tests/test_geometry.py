@@ -2,15 +2,7 @@ import numpy as np
 import jax.numpy as jnp
 
 from foarjax.common import geometry
-
-
-def _np_euler(a):
-    rx, ry, rz = a
-    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
-    mx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    my = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    mz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return mz @ my @ mx
+from numpy_reference import euler_to_matrix as _np_euler
 
 
 def test_euler_quat_6d_round_trips():

@@ -11,6 +11,7 @@ from foarjax.data.augment import (AugmentConfig, adjust_colors, augment_actions,
                                   check_state_layout, cloud_centroid, color_jitter, rotation_center, sample_rigid,
                                   sample_yaw_shift, state_part, transform_positions, world_motion_in_camera)
 from foarjax.common.geometry import euler_to_matrix, matrix_to_rotation_6d
+from numpy_reference import euler_to_matrix as _np_rot
 
 
 def _random_rot6d(rng, shape):
@@ -119,16 +120,6 @@ def test_color_jitter_bounds_probability_and_identity():
 LAYOUT = (("tcp_pos", 3), ("tcp_rot6d", 6), ("gripper_width", 1), ("tool_pos_at_reset", 3),
           ("tool_rot6d_at_reset", 6), ("object_pos", 6), ("object_rot6d", 12), ("tcp_in_tool_at_reset", 3),
           ("tcp_in_objects", 6), ("coarse_progress", 8))  # peel's layout: two objects
-
-
-def _np_rot(angles):
-    """(3,) Euler angles -> Rz Ry Rx, float64, written out by hand."""
-    rx, ry, rz = angles
-    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
-    mx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    my = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    mz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return mz @ my @ mx
 
 
 def _np_state(tcp, tcp_rot, width, tool, tool_rot, objs, objs_rot, progress):
