@@ -242,3 +242,24 @@ def test_a_run_saved_before_a_config_field_existed_still_resumes(state_runs, tmp
     summary = train_loop.train(train_loop.resume_configs(str(old), {"steps": STEPS}), resume=True, progress=False,
                                log=lambda *_: None)
     assert summary["steps"] == STEPS
+
+
+def test_policy_ft_scales_set_the_ft_normalization(state_runs):
+    """--policy.ft_force_scale / ft_torque_scale reach the run's norm stats, and the pipeline divides by them."""
+    from foarjax.data.normalize import normalize_ft
+    from foarjax.policy import PolicyConfig
+    from foarjax.training.dataset import norm_stats_for
+
+    tmp, _, _ = state_runs
+    dataset = open_dataset(str(tmp / "data"))
+    cfgs = train_loop.resolve_configs(
+        train_loop.RunConfig(task=TASK, policy=POLICY, preset="state", data_dir=str(tmp / "data")),
+        ["policy.ft_force_scale=10", "policy.ft_torque_scale=0.5"])
+    stats = norm_stats_for(dataset, cfgs.pipeline, cfgs.policy)
+    assert stats["ft_scale"] == [10.0] * 3 + [0.5] * 3
+    assert norm_stats_for(dataset, cfgs.pipeline)["ft_scale"] == [80.0] * 3 + [10.0] * 3  # the default
+    raw = np.random.default_rng(3).normal(size=(4, 6)).astype(np.float32) * 20
+    np.testing.assert_allclose(np.asarray(normalize_ft(jnp.asarray(raw), stats)),
+                               raw / np.array([10, 10, 10, 0.5, 0.5, 0.5]), rtol=1e-6)
+    with pytest.raises(ValueError, match="ft_force_scale"):
+        PolicyConfig(ft_force_scale=0.0)

@@ -53,7 +53,7 @@ def measure(args) -> dict:
     mesh = parallel.make_data_mesh()
     policy = policy_lib.get(args.policy)
     sample_batch, data, train_step, schedule = make_loop_functions(
-        cfgs, policy, dataset, norm_stats_for(dataset, cfgs.pipeline), mesh)
+        cfgs, policy, dataset, norm_stats_for(dataset, cfgs.pipeline, cfgs.policy), mesh)
     holder = {"state": parallel.put_replicated(init_train_state_on_host(policy, cfgs.policy, cfgs.train), mesh)}
     fixed_batch = sample_batch(data, holder["state"].step)
 

@@ -72,8 +72,9 @@ class PolicyConfig:
     in the contact predictor (paper (128, 512); the authors' code (128, 256)). ``alpha``: BCE weight
     (paper 0.1, code 10). ``force_mlp_pool`` (force_encoder "mlp" only): "mean" = per-sample MLP then mean over
     time, "flatten" = MLP on the flattened history. ``contact_force_threshold``/``contact_torque_threshold``
-    (contact_gate "detected" only, N and N·m) with ``ft_force_scale``/``ft_torque_scale`` undoing the F/T
-    normalization. ``compute_dtype``: dtype of the forward pass (params are stored in float32).
+    (contact_gate "detected" only, N and N·m). ``ft_force_scale``/``ft_torque_scale`` (N, N·m): the F/T
+    normalization, every policy input sample divided by them (the trainer writes them into the run's norm
+    stats; 80 N / 10 N·m by default, so a 10 N contact reads 0.125). ``compute_dtype``: dtype of the forward pass (params are stored in float32).
 
     ``obs``: "pointcloud" (the paper: sparse encoder + point transformer -> h_s; the contact predictor and
     ``dp`` see the RGB frame) or "state" (an MLP over the task's privileged state observation of
@@ -121,6 +122,9 @@ class PolicyConfig:
                              f"{self.state_encoder_widths}")
         if self.ft_rate_hz not in FT_RATES_HZ:
             raise ValueError(f"ft_rate_hz must be one of {FT_RATES_HZ}, got {self.ft_rate_hz}")
+        if not (self.ft_force_scale > 0 and self.ft_torque_scale > 0):
+            raise ValueError(f"ft_force_scale and ft_torque_scale must be > 0 (N, N·m), got {self.ft_force_scale}, "
+                             f"{self.ft_torque_scale}")
         if self.ft_history < 1:
             raise ValueError(f"ft_history must be >= 1, got {self.ft_history}")
         if self.point_encoder.out_channels != self.transformer.d_model:

@@ -53,17 +53,19 @@ def dataset_checksum(meta: dict) -> str:
     return hashlib.sha256(json.dumps(meta["checksums"], sort_keys=True).encode()).hexdigest()
 
 
-def norm_stats_for(dataset, pipeline: PipelineConfig) -> dict:
-    """Action bounds from the demonstrations, widened by the augmentation's reach (see data/normalize)."""
-    from foarjax.data.normalize import compute_norm_stats
+def norm_stats_for(dataset, pipeline: PipelineConfig, policy_cfg: PolicyConfig | None = None) -> dict:
+    """Action bounds from the demonstrations, widened by the augmentation's reach (see data/normalize); the
+    F/T is divided by the policy's ``ft_force_scale`` / ``ft_torque_scale`` (default 80 N, 10 N·m)."""
+    from foarjax.data.normalize import NormConfig, compute_norm_stats, compute_state_stats
 
-    from foarjax.data.normalize import compute_state_stats
-
+    policy_cfg = PolicyConfig() if policy_cfg is None else policy_cfg
     action = np.asarray(dataset["action"])
     aug = pipeline.augment
     stats = compute_norm_stats(action[:, :3], width=action[:, 9],
                                translation=aug.translation if aug.spatial else 0.0,
-                               rotation_deg=aug.rotation_deg if aug.spatial else 0.0)
+                               rotation_deg=aug.rotation_deg if aug.spatial else 0.0,
+                               cfg=NormConfig(force_max=policy_cfg.ft_force_scale,
+                                              torque_max=policy_cfg.ft_torque_scale))
     if pipeline.obs == "state":
         stats.update(compute_state_stats(np.asarray(dataset["state"])))
     return stats

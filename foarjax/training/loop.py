@@ -210,7 +210,7 @@ def prepare_run_data(cfgs: RunConfigs, run_dir: str, saved: dict | None, *, prog
     phase("dataset_s")
     dataset = open_dataset(path, expected_task=cfgs.run.task)
     check_dataset_matches(dataset, path, cfgs.policy)
-    norm_stats = norm_stats_for(dataset, cfgs.pipeline)
+    norm_stats = norm_stats_for(dataset, cfgs.pipeline, cfgs.policy)
     config = run_config_dict(cfgs, norm_stats=norm_stats, dataset=dataset, dataset_path=path)
     if saved is not None and saved["dataset"]["checksum"] != config["dataset"]["checksum"]:
         raise ValueError(f"--resume: the dataset at {path} differs from the one the run started with")
