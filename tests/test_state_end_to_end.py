@@ -263,3 +263,21 @@ def test_policy_ft_scales_set_the_ft_normalization(state_runs):
                                raw / np.array([10, 10, 10, 0.5, 0.5, 0.5]), rtol=1e-6)
     with pytest.raises(ValueError, match="ft_force_scale"):
         PolicyConfig(ft_force_scale=0.0)
+
+
+def test_ft_sensitivity_cli_on_a_tiny_state_run(state_runs, tmp_path, capsys):
+    """experiments/ft_sensitivity.py end to end on the tiny run: a JSON with both groups; a phase without
+    frames gets one clear line."""
+    import sys
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "experiments"))
+    import ft_sensitivity
+
+    tmp, full, _ = state_runs
+    out = str(tmp_path / "fts.json")
+    assert ft_sensitivity.main(["--ckpt", full["run_dir"], "--data", str(tmp / "data"), "--phase", "0",
+                                "--frames", "4", "--repeats", "1", "--out", out]) == 0
+    result = json.load(open(out))
+    assert set(result) == {"descending", "holding", "_check", "_meta"} and result["_meta"]["frames"] == 4
+    assert ft_sensitivity.main(["--ckpt", full["run_dir"], "--data", str(tmp / "data"), "--phase", "9",
+                                "--out", out]) == 2
+    assert "no frame of phase 9" in capsys.readouterr().err
