@@ -57,6 +57,16 @@ def test_demos_onto_an_existing_dataset_is_one_line(tmp_path, capsys):
     assert os.listdir(existing) == ["meta.json"]
 
 
+def test_demos_with_a_contact_noise_out_of_range_is_one_line(tmp_path, capsys):
+    out = tmp_path / "data"
+    with pytest.raises(SystemExit) as stop:
+        demos.main(["--task", "wipe", "--num", "1", "--out", str(out), "--contact-noise-mm", "30", "--quiet"])
+    assert stop.value.code == 2
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "error" in line]
+    assert len(err) == 1 and "--contact-noise-mm must be between 0 and 20 mm" in err[0]
+    assert not out.exists()
+
+
 def test_open3d_without_libusb_gets_a_one_line_hint_and_an_ascii_cloud(tmp_path, monkeypatch):
     import numpy as np
 

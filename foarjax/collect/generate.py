@@ -27,7 +27,9 @@ class DemoRequest:
     ``max_steps`` caps the episode in 10 Hz control steps; ``steps_per_call`` splits the jitted loop;
     ``expert`` is the expert's ``grasp_knowledge``: "true" (it knows the grasp offset), "nominal" (it assumes
     the nominal grasp) or "ft" (it finds contact with the wrist F/T and regulates the force: every decision
-    from what a force-aware policy can observe too; docs/decisions/data.md)."""
+    from what a force-aware policy can observe too; docs/decisions/data.md). ``contact_noise`` (m): std of a
+    perturbation of the executed target's height during contact work, the recorded actions staying the
+    expert's (``foarjax.sim.rollout``; 0 = none)."""
     task: str = "wipe"
     num: int = 8
     out: Optional[str] = None
@@ -40,6 +42,7 @@ class DemoRequest:
     overwrite: bool = False
     steps_per_call: Optional[int] = None
     expert: str = "true"
+    contact_noise: float = 0.0
     progress: bool = True
 
     def checked(self) -> "DemoRequest":
@@ -55,6 +58,8 @@ class DemoRequest:
         disturbance_name(self.disturbance)  # ValueError naming the choices
         if self.expert not in EXPERTS:
             raise ValueError(f"--expert must be one of {', '.join(EXPERTS)}, got {self.expert!r}")
+        if not 0.0 <= self.contact_noise <= 0.02:
+            raise ValueError(f"--contact-noise-mm must be between 0 and 20 mm, got {self.contact_noise * 1e3:g}")
         if self.disturbance != "none" and self.task != "wipe_general":
             raise ValueError(f"--disturbance {self.disturbance} applies to wipe_general only, not {self.task}")
         if self.camera is not None and (len(self.camera) != 2 or min(self.camera) < 1):
@@ -155,13 +160,15 @@ def generate_demos(request: DemoRequest) -> dict:
         "max_steps": request.max_steps, "steps_per_call": request.steps_per_call, "expert": request.expert,
         "task_config": to_dict(task.cfg), "versions": versions(),
     }
+    if request.contact_noise > 0:  # datasets without it stay what they were
+        generator_config["contact_noise"] = request.contact_noise
     with DatasetWriter(request.out, task=request.task, generator_config=generator_config,
                        overwrite=request.overwrite) as writer:
         steps = min(request.max_steps or task.cfg.episode_steps, task.cfg.episode_steps)
         # the default expert runs with no overrides, so its datasets stay what they were before ``expert``
         overrides = None if request.expert == "true" else {"grasp_knowledge": request.expert}
         rollout = make_collector(task, render=request.render, expert_overrides=overrides, steps=steps,
-                                 steps_per_call=request.steps_per_call)
+                                 steps_per_call=request.steps_per_call, contact_noise=request.contact_noise)
         setup_s = time.perf_counter() - start
         run = stream_batches(rollout, episode_seeds(request.seed, request.num), request.batch, writer,
                              progress=request.progress, desc=f"{request.task} demos")

@@ -7,6 +7,13 @@ action the expert sends at t (converted to the camera frame, as the dataset stor
 the task progress after the step, and the 10 F/T samples measured *during* step t (times
 t·0.1 + 0.01 … t·0.1 + 0.1 s, the sensor's noisy reading: load + bias + noise, sensor frame).
 An episode's ``length`` is the step at which the expert reports "done" (phase 3) plus one, or T_max.
+
+``contact_noise`` (m) perturbs what is *executed* during contact work (expert phase 1), never what is
+recorded: the executed target's height moves by δ(t), a per-episode Ornstein–Uhlenbeck process of that
+standard deviation and ``CONTACT_NOISE_TAU_S`` time constant along world z, while the dataset keeps the
+expert's own action. The pressing force then wanders away from what the expert holds, and an expert that
+regulates it with the F/T (``--expert ft``) shows its correction in the recorded actions: states a clean
+expert never visits, labelled with what it does there (noise injection as in DART, Laskey et al. 2017).
 """
 
 from __future__ import annotations
@@ -25,6 +32,14 @@ from foarjax.sim.experts import get_expert
 from foarjax.sim.scene import CONTROL_DT, FT_PER_CONTROL
 
 TCP_QUAT_IN_GRIPPER = jnp.array([0.0, 1.0, 0.0, 0.0])  # robot.TCP_IN_GRIPPER as a quaternion
+CONTACT_NOISE_TAU_S = 0.5
+_CONTACT_NOISE_SALT = 0xC0DE
+
+
+def contact_noise_step(delta, key, std: float, dt: float = CONTROL_DT, tau: float = CONTACT_NOISE_TAU_S):
+    """One exact step of the Ornstein–Uhlenbeck perturbation: stationary std ``std``, time constant ``tau``."""
+    a = float(np.exp(-dt / tau))
+    return a * delta + float(std * np.sqrt(1.0 - a * a)) * jax.random.normal(key, jnp.shape(delta))
 
 
 def _expert_config(expert, task_name: str, overrides: dict | None):
@@ -39,10 +54,13 @@ def _expert_config(expert, task_name: str, overrides: dict | None):
 
 
 def make_collector(task, *, render: bool = True, expert_overrides: dict | None = None, steps: int | None = None,
-                   steps_per_call: int | None = None) -> ChunkedLoop:
+                   steps_per_call: int | None = None, contact_noise: float = 0.0) -> ChunkedLoop:
     """The batched expert rollout ``keys (E, 2) -> episodes`` as a ``ChunkedLoop`` (call it; keep it to reuse
     its compilation; ``.compile(keys)`` compiles ahead). steps: T_max (default the task's
-    ``episode_steps``); steps_per_call: control steps per jitted call (None: the whole episode in one)."""
+    ``episode_steps``); steps_per_call: control steps per jitted call (None: the whole episode in one);
+    contact_noise: std (m) of the executed height perturbation during contact work (module docstring)."""
+    if not contact_noise >= 0.0:
+        raise ValueError(f"contact_noise must be >= 0 (m), got {contact_noise}")
     expert = get_expert(task.name)
     expert_cfg = _expert_config(expert, task.name, expert_overrides)
     num_steps = int(steps or task.cfg.episode_steps)
@@ -51,11 +69,16 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
     def init_one(key):
         reset_key, expert_key, render_key = jax.random.split(key, 3)
         state = task.reset(reset_key)
-        return (state, expert.init_expert(expert_key, task, state, expert_cfg)), render_key
+        return (state, expert.init_expert(expert_key, task, state, expert_cfg), jnp.zeros(())), render_key
 
     def step_one(carry, t, render_key):
-        state, es = carry
+        state, es, delta = carry
         action, es, phase = expert.expert_action(task, es, state, expert_cfg)
+        executed = action
+        if contact_noise > 0.0:
+            noise_key = jax.random.fold_in(jax.random.fold_in(render_key, _CONTACT_NOISE_SALT), t)
+            delta = jnp.where(phase == 1, contact_noise_step(delta, noise_key, contact_noise), 0.0)
+            executed = action.at[2].add(delta)
         pos, rot = state.data.site_xpos[task.robot.tcp_site], state.data.xquat[task.robot.gripper_body]
         obs = {"ee_pos": pos, "ee_quat": quat_mul(rot, TCP_QUAT_IN_GRIPPER),
                "gripper_width": state.data.qpos[task.robot.qpos_adr[6]] + state.data.qpos[task.robot.qpos_adr[7]],
@@ -64,13 +87,13 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
             rgb, depth = task.render(state, jax.random.fold_in(render_key, t))
             obs["rgb"] = rgb
             obs["depth"] = jnp.round(jnp.clip(depth, 0.0, 65.535) * 1000.0).astype(jnp.uint16)
-        state = task.step(state, action)
+        state = task.step(state, executed)
         out = dict(obs, action=world_target_to_camera(action, cam_to_world), phase=phase,
                    progress=state.metrics["progress"], ft=task.ft_reading(state), ft_sensor_quat=state.ft_quat)
-        return (state, es), out
+        return (state, es, delta), out
 
     def finish_one(carry, traj):
-        state, es = carry
+        state, es, _ = carry
         done = traj["phase"] == 3
         length = jnp.where(jnp.any(done), jnp.argmax(done) + 1, num_steps).astype(jnp.int32)
         ft_time = ((jnp.arange(num_steps * FT_PER_CONTROL) + 1) * (CONTROL_DT / FT_PER_CONTROL)).astype(jnp.float32)

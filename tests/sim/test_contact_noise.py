@@ -1,0 +1,67 @@
+"""The executed-height perturbation of contact work (``make_collector(contact_noise=...)``): the
+Ornstein–Uhlenbeck step against its closed-form statistics, and on wipe episodes that only contact work is
+perturbed, only what is executed (the TCP follows the perturbed target) and never what is recorded before it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import foarjax.sim as sim
+from foarjax.collect.generate import DemoRequest
+from foarjax.sim.rollout import (CONTACT_NOISE_TAU_S, collect_expert_episodes, contact_noise_step, keys_from_seeds,
+                                 make_collector)
+from foarjax.sim.scene import CONTROL_DT
+
+STEPS = 70  # the default wipe expert starts its contact work at step ~50
+
+
+def test_ou_step_has_the_stationary_std_and_the_autocorrelation():
+    std, chains, length = 0.003, 4000, 40
+    keys = jax.random.split(jax.random.PRNGKey(11), length)
+    delta = jnp.asarray(np.random.default_rng(0).normal(size=chains) * std, jnp.float32)  # stationary start
+    trace = [delta]
+    for key in keys:
+        delta = contact_noise_step(delta, key, std)
+        trace.append(delta)
+    trace = np.asarray(jnp.stack(trace), np.float64)  # (length + 1, chains)
+    assert trace.std() == pytest.approx(std, rel=0.03)
+    a = np.exp(-CONTROL_DT / CONTACT_NOISE_TAU_S)
+    lag1 = np.mean(trace[1:] * trace[:-1]) / np.mean(trace[:-1] ** 2)
+    assert lag1 == pytest.approx(a, abs=0.01)
+    lag5 = np.mean(trace[5:] * trace[:-5]) / np.mean(trace[:-5] ** 2)
+    assert lag5 == pytest.approx(a ** 5, abs=0.02)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    task = sim.make("wipe")
+    keys = keys_from_seeds([2, 5])
+    clean = collect_expert_episodes(task, keys, collector=make_collector(task, render=False, steps=STEPS))
+    noisy = collect_expert_episodes(task, keys, collector=make_collector(task, render=False, steps=STEPS,
+                                                                         contact_noise=0.004))
+    return clean, noisy
+
+
+def test_only_contact_work_is_perturbed(pair):
+    clean, noisy = pair
+    for e in range(2):
+        phase = clean["phase"][e]
+        assert (phase == 1).any(), "the episode should reach contact work within STEPS"
+        first = int(np.argmax(phase == 1))
+        # up to and including the first contact-work step, everything recorded is identical
+        for name in ("action", "ee_pos", "state", "phase"):
+            np.testing.assert_array_equal(noisy[name][e, :first + 1], clean[name][e, :first + 1])
+        # afterwards the TCP no longer follows the clean run: the executed target moved along world z
+        z_gap = np.abs(noisy["ee_pos"][e, first + 2:, 2] - clean["ee_pos"][e, first + 2:, 2])
+        assert z_gap.max() > 5e-4
+        # ... and sideways it follows the same path (the perturbation is vertical)
+        xy_gap = np.abs(noisy["ee_pos"][e, first + 2:, :2] - clean["ee_pos"][e, first + 2:, :2])
+        assert xy_gap.max() < 0.5 * z_gap.max() + 1e-4
+
+
+def test_bad_contact_noise_gets_one_line():
+    with pytest.raises(ValueError, match="contact_noise must be >= 0"):
+        make_collector(sim.make("wipe"), render=False, steps=2, contact_noise=-1.0)
+    with pytest.raises(ValueError, match="between 0 and 20 mm"):
+        DemoRequest(contact_noise=0.05).checked()
