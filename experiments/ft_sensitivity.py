@@ -2,9 +2,11 @@
 F/T window changed and the same DDIM noise, against the unchanged ones.
 
 For each frame of the chosen expert phase (default 1, contact work), the F/T window the policy sees gets
-``v`` newtons more pressing force (the window's force along the world's up axis moved by ``-v``: while the
-pad presses on the board the wrist sensor's up component falls by the pressing force; the script prints
-that drop, measured on the dataset, as a check) or has its force scaled by ``s``. Reported per group of
+``v`` newtons more pressing force over the whole window ("press +v": the window's force along the world's up
+axis moved by ``-v``; while the pad presses on the board the wrist sensor's up component falls by the
+pressing force, and the script prints that drop, measured on the dataset, as a check), over its newest
+quarter only ("rise +v": the force has just risen; a constant offset of the whole window looks like the
+sensor's per-episode bias, which a policy may rightly ignore), or has its force scaled by ``s``. Reported per group of
 frames: the mean change of the chunk's world height (mm) at its first, mean and last action, and of φ.
 Groups: frames where the demonstrated chunk descends by more than 10 mm ("descending": the expert is
 looking for the board) and frames where it stays within 3 mm ("holding": pressing while wiping). A policy
@@ -27,13 +29,15 @@ DESCENT_MM, HOLD_MM = 10.0, 3.0
 
 def changed_ft(ft, up, force_scale: float, kind: str, value: float):
     """ft (B, T, 6) normalized camera frame, up (B, 3) world up in the camera frame -> the changed window:
-    kind "press": ``value`` N more pressing force (the force along up lowered by ``value``); "scale": the
-    force part multiplied by ``value``. Torques are left as they are."""
+    kind "press": ``value`` N more pressing force in every sample (the force along up lowered by ``value``);
+    "rise": the same in the newest ``max(1, T // 4)`` samples only; "scale": the force part multiplied by
+    ``value``. Torques are left as they are."""
     if kind == "scale":
         return ft.at[..., :3].multiply(value)
-    if kind == "press":
-        return ft.at[..., :3].add((-value / force_scale) * up[:, None, :])
-    raise ValueError(f"kind must be 'press' or 'scale', got {kind!r}")
+    if kind in ("press", "rise"):
+        first = 0 if kind == "press" else ft.shape[1] - max(1, ft.shape[1] // 4)
+        return ft.at[:, first:, :3].add((-value / force_scale) * up[:, None, :])
+    raise ValueError(f"kind must be 'press', 'rise' or 'scale', got {kind!r}")
 
 
 def height_changes(chunk, base, up) -> dict:
@@ -72,7 +76,7 @@ def sensitivity(sample, params, state, obs: dict, up, norm: dict, *, repeats: in
         return phi, unnormalize_actions(chunk, norm)
 
     groups, drop = frame_groups(unnormalize_actions(obs["action"], norm), up)
-    variants = [("press", v) for v in OFFSETS_N] + [("scale", s) for s in SCALES]
+    variants = [(kind, v) for kind in ("press", "rise") for v in OFFSETS_N] + [("scale", s) for s in SCALES]
     sums = {g: {"policy_drop_mm": [], "changes": {f"{k} {v:+g}": {"first": [], "mean": [], "last": [], "phi": []}
                                                   for k, v in variants}} for g in groups}
     for rep in range(repeats):
@@ -113,7 +117,7 @@ def format_table(result: dict) -> str:
                      f"policy {row['policy_drop_mm']:+.1f} mm")
         for name, c in row["changes"].items():
             lines.append(f"{'':<12s}{name:<12s}{c['first']:>+10.2f}{c['mean']:>+10.2f}{c['last']:>+10.2f}{c['phi']:>+8.3f}")
-    return "\n".join(lines) + "\n(mm of world height; press +v: v N more pressing force in the whole F/T window)"
+    return "\n".join(lines) + "\n(mm of world height; press +v: v N more pressing force in the whole F/T window, rise +v: in its newest quarter)"
 
 
 def main(argv=None) -> int:

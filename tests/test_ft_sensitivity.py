@@ -31,6 +31,9 @@ def test_changed_ft_moves_only_the_force_along_up():
     sideways = delta[..., :3] - np.einsum("btc,bc->bt", delta[..., :3], up)[..., None] * np.asarray(up)[:, None]
     np.testing.assert_allclose(sideways, 0.0, atol=1e-6)
     np.testing.assert_array_equal(delta[..., 3:], 0.0)
+    risen = np.asarray(fs.changed_ft(ft, up, SCALE, "rise", 12.0)) - np.asarray(ft)
+    np.testing.assert_array_equal(risen[:, :6], 0.0)  # 7 samples: only the newest 7 // 4 = 1 changes
+    np.testing.assert_allclose(np.einsum("btc,bc->bt", risen[:, 6:, :3], up) * SCALE, -12.0, rtol=1e-4)
     scaled = np.asarray(fs.changed_ft(ft, up, SCALE, "scale", 2.0))
     np.testing.assert_allclose(scaled[..., :3], 2 * np.asarray(ft)[..., :3], rtol=1e-6)
     np.testing.assert_array_equal(scaled[..., 3:], np.asarray(ft)[..., 3:])
@@ -40,7 +43,8 @@ def test_changed_ft_moves_only_the_force_along_up():
 
 def test_a_linear_force_policy_is_measured_exactly():
     """Stand-in: every action of the chunk sits k m per N of the newest force along up above a base point, and
-    the chunk's last action adds a descent of ``slope`` per N; φ = 0.01 per N. 'press +v' lowers that force by v."""
+    the chunk's last action adds a descent of ``slope`` per N; φ = 0.01 per N. 'press +v' and 'rise +v' both
+    lower that (newest) force by v."""
     rng = np.random.default_rng(1)
     batch, horizon, k, slope = 8, 5, 0.0004, 0.0002
     up = _unit_rows(rng, batch)
@@ -65,8 +69,8 @@ def test_a_linear_force_policy_is_measured_exactly():
     assert out["descending"]["frames"] == batch // 2 and out["holding"]["frames"] == batch // 2
     assert out["descending"]["demo_drop_mm"] == pytest.approx(-20.0, abs=1e-3)
     for group in ("descending", "holding"):
-        for v in fs.OFFSETS_N:
-            row = out[group]["changes"][f"press {v:+g}"]
+        for kind, v in [(kind, v) for kind in ("press", "rise") for v in fs.OFFSETS_N]:
+            row = out[group]["changes"][f"{kind} {v:+g}"]
             assert row["first"] == pytest.approx(-k * v * 1e3, abs=2e-3)
             assert row["last"] == pytest.approx(-(k + slope) * v * 1e3, abs=2e-3)
             assert row["mean"] == pytest.approx(-(k + slope / 2) * v * 1e3, abs=2e-3)
