@@ -24,7 +24,9 @@
 #   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes),
 #   TRAIN_ARGS (more train flags, e.g. "--train.batch_size=256 --policy.head_down_dims=(128,256)"),
 #   EXPERT (the demos' scripted expert, foarjax.demos --expert: true (default) or ft; with ft the demos go into
-#   data/T-state-ft and the runs into runs/T-P-state-ft, so both studies can live side by side).
+#   data/T-state-ft and the runs into runs/T-P-state-ft, so both studies can live side by side; any other
+#   value only names the folders, e.g. EXPERT=ft-cn2 trains on data/T-state-ft-cn2 made beforehand with
+#   `python -m foarjax.demos --expert ft --contact-noise-mm 2 --no-render --out data/T-state-ft-cn2`).
 source "$(dirname "$0")/job_setup.sh"
 EXPERT=${EXPERT:-true}; sfx=""; [ "$EXPERT" != true ] && sfx=-$EXPERT
 
