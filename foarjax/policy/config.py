@@ -74,7 +74,8 @@ class PolicyConfig:
     time, "flatten" = MLP on the flattened history. ``contact_force_threshold``/``contact_torque_threshold``
     (contact_gate "detected" only, N and N·m). ``ft_force_scale``/``ft_torque_scale`` (N, N·m): the F/T
     normalization, every policy input sample divided by them (the trainer writes them into the run's norm
-    stats; 80 N / 10 N·m by default, so a 10 N contact reads 0.125). ``compute_dtype``: dtype of the forward pass (params are stored in float32).
+    stats; 80 N / 10 N·m by default, so a 10 N contact reads 0.125). ``compute_dtype``: dtype of the
+    forward pass (params are stored in float32).
 
     ``obs``: "pointcloud" (the paper: sparse encoder + point transformer -> h_s; the contact predictor and
     ``dp`` see the RGB frame) or "state" (an MLP over the task's privileged state observation of
