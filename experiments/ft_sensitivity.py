@@ -116,8 +116,10 @@ def format_table(result: dict) -> str:
         lines.append(f"{g:<12s}{'frames':<12s}{row['frames']:>10d}   demo drop {row['demo_drop_mm']:+.1f} mm, "
                      f"policy {row['policy_drop_mm']:+.1f} mm")
         for name, c in row["changes"].items():
-            lines.append(f"{'':<12s}{name:<12s}{c['first']:>+10.2f}{c['mean']:>+10.2f}{c['last']:>+10.2f}{c['phi']:>+8.3f}")
-    return "\n".join(lines) + "\n(mm of world height; press +v: v N more pressing force in the whole F/T window, rise +v: in its newest quarter)"
+            lines.append(f"{'':<12s}{name:<12s}{c['first']:>+10.2f}{c['mean']:>+10.2f}{c['last']:>+10.2f}"
+                         f"{c['phi']:>+8.3f}")
+    return "\n".join(lines) + ("\n(mm of world height; press +v: v N more pressing force in the whole F/T window, "
+                               "rise +v: in its newest quarter)")
 
 
 def main(argv=None) -> int:
@@ -160,7 +162,8 @@ def main(argv=None) -> int:
     obs, _ = sampler.gather(jax.random.PRNGKey(0), jnp.asarray(frames))
     result = sensitivity(trained.policy.sample_fn(trained.policy_cfg), trained.params, trained.model_state,
                          dict(obs), up, trained.norm_stats, repeats=args.repeats)
-    force_up = np.asarray(jnp.einsum("btc,bc->bt", obs["ft"][..., :3], up))[:, -1] * float(trained.norm_stats["ft_scale"][0])
+    force_scale = float(trained.norm_stats["ft_scale"][0])
+    force_up = np.asarray(jnp.einsum("btc,bc->bt", obs["ft"][..., :3], up))[:, -1] * force_scale
     contact = np.asarray(obs["contact"]) > 0.5 if "contact" in obs else np.zeros(frames.size, bool)
     result["_check"] = {"force_up_newest_N_mean": float(force_up.mean()),
                         "force_up_contact_labelled_N": float(force_up[contact].mean()) if contact.any() else None,
