@@ -152,24 +152,30 @@ def test_tiny_end_to_end_run_is_valid_and_bit_identical(tmp_path, capsys, monkey
     assert not os.path.exists(tmp_path / "b" / "preview")
 
 
-@pytest.mark.parametrize("expert, overrides", [("true", None), ("ft", {"grasp_knowledge": "ft"})])
-def test_expert_choice_reaches_the_collector_and_the_dataset(tmp_path, monkeypatch, expert, overrides):
+@pytest.mark.parametrize("expert, overrides, noise_mm", [("true", None, 0.0), ("ft", {"grasp_knowledge": "ft"}, 0.0),
+                                                   ("ft", {"grasp_knowledge": "ft"}, 2.0)])
+def test_expert_choice_reaches_the_collector_and_the_dataset(tmp_path, monkeypatch, expert, overrides, noise_mm):
     """--expert picks the scripted expert's grasp_knowledge (the default runs it without overrides, so older
-    datasets regenerate unchanged) and is written into the dataset's generator config."""
+    datasets regenerate unchanged) and is written into the dataset's generator config; --contact-noise-mm
+    reaches the collector in metres and is recorded only when set."""
     from foarjax.data import open_dataset
     from foarjax.sim import rollout
 
     seen = {}
 
-    def fake_collector(task, *, render, expert_overrides, steps, steps_per_call):
-        seen.update(render=render, overrides=expert_overrides)
+    def fake_collector(task, *, render, expert_overrides, steps, steps_per_call, contact_noise):
+        seen.update(render=render, overrides=expert_overrides, contact_noise=contact_noise)
         return lambda keys: keyed_rollout(keys, t_max=4)
 
     monkeypatch.setattr(rollout, "make_collector", fake_collector)
-    args = demos.parse_args(["--num", "2", "--no-render", "--expert", expert, "--out", str(tmp_path / "d"), "--quiet"])
+    args = demos.parse_args(["--num", "2", "--no-render", "--expert", expert, "--out", str(tmp_path / "d"), "--quiet",
+                             "--contact-noise-mm", str(noise_mm)])
     summary = generate.generate_demos(args.request)
-    assert seen == {"render": False, "overrides": overrides} and summary["expert"] == expert
-    assert open_dataset(tmp_path / "d").meta["generator_config"]["expert"] == expert
+    assert seen == {"render": False, "overrides": overrides, "contact_noise": pytest.approx(noise_mm / 1000)}
+    assert summary["expert"] == expert
+    config = open_dataset(tmp_path / "d").meta["generator_config"]
+    assert config["expert"] == expert
+    assert config.get("contact_noise") == (pytest.approx(noise_mm / 1000) if noise_mm else None)
 
 
 def test_unknown_expert_is_one_clear_error(capsys):
