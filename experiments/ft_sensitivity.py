@@ -40,11 +40,16 @@ def changed_ft(ft, up, force_scale: float, kind: str, value: float):
     raise ValueError(f"kind must be 'press', 'rise' or 'scale', got {kind!r}")
 
 
-def height_changes(chunk, base, up) -> dict:
-    """Chunks (B, T_a, >=3) world-unnormalized, camera frame -> first/mean/last height change (B,) in mm."""
+def heights_mm(xyz, up):
+    """(B, T, >=3) camera-frame vectors (m) -> (B, T) their components along world up ``up`` (B, 3), in mm."""
     import jax.numpy as jnp
 
-    dz = jnp.einsum("btc,bc->bt", chunk[..., :3] - base[..., :3], up) * 1e3
+    return jnp.einsum("btc,bc->bt", xyz[..., :3], up) * 1e3
+
+
+def height_changes(chunk, base, up) -> dict:
+    """Chunks (B, T_a, >=3) world-unnormalized, camera frame -> first/mean/last height change (B,) in mm."""
+    dz = heights_mm(chunk[..., :3] - base[..., :3], up)
     return {"first": dz[:, 0], "mean": dz.mean(axis=1), "last": dz[:, -1]}
 
 
@@ -52,7 +57,7 @@ def frame_groups(true_chunk, up) -> dict:
     """The demonstrated chunks' world-height drop over the horizon -> boolean masks per group."""
     import jax.numpy as jnp
 
-    height = jnp.einsum("btc,bc->bt", true_chunk[..., :3], up) * 1e3
+    height = heights_mm(true_chunk, up)
     drop = height[:, -1] - height[:, 0]
     return {"descending": drop < -DESCENT_MM, "holding": jnp.abs(drop) < HOLD_MM}, drop
 
@@ -63,7 +68,6 @@ def sensitivity(sample, params, state, obs: dict, up, norm: dict, *, repeats: in
     "changes": {"press +10": {"first", "mean", "last", "phi"}, ...}}}, means over frames and ``repeats``
     noise keys."""
     import jax
-    import jax.numpy as jnp
 
     from foarjax.data.normalize import unnormalize_actions
 
@@ -82,7 +86,7 @@ def sensitivity(sample, params, state, obs: dict, up, norm: dict, *, repeats: in
     for rep in range(repeats):
         key = jax.random.PRNGKey(seed + rep)
         phi0, base = run(obs["ft"], key)
-        policy = jnp.einsum("btc,bc->bt", base[..., :3], up) * 1e3
+        policy = heights_mm(base, up)
         for g, mask in groups.items():
             sums[g]["policy_drop_mm"].append(policy[:, -1] - policy[:, 0])
         for kind, value in variants:
