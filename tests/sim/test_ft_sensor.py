@@ -124,7 +124,10 @@ def test_bias_and_noise_statistics():
     assert np.all(np.abs(biases.mean(0)) < 4 * std / np.sqrt(len(biases)))
     np.testing.assert_allclose(biases.std(0), std, rtol=0.03)
 
-    raw = jnp.asarray(np.random.default_rng().normal(0, 3, (50000, 6)), jnp.float32)
+    # Raw loads a tenth of full scale per channel: 10 sigma below the clip, so no sample is saturated
+    # (a clipped sample's error is the overload, not noise).
+    scale = 0.1 * np.asarray(cfg.full_scale)
+    raw = jnp.asarray(np.random.default_rng().normal(0, 1, (50000, 6)) * scale, jnp.float32)
     bias = jnp.asarray(biases[0], jnp.float32)
     reading = np.asarray(fts.read_ft(cfg, raw, bias, jax.random.PRNGKey(1)), np.float64)
     err = reading - np.asarray(raw, np.float64) - biases[0]
