@@ -62,13 +62,13 @@ def o3d():
     return module
 
 
-# The longest files on a 2-core CPU (``--durations``, 2026-12-21), longest first; the rest keep their order.
+# The longest files on a 2-core CPU (``--durations=0``, 2026-12-21), longest first; the rest keep their order.
 LONGEST_FIRST = (
-    "tests/test_train_loop.py", "tests/test_state_end_to_end.py", "tests/test_notebook.py", "tests/test_evaluate.py",
-    "tests/test_interrupts.py", "tests/test_nonfinite.py", "tests/sim/test_wipe.py", "tests/test_flat_update.py",
-    "tests/test_observe_act.py",
-    "tests/sim/test_wipe_general.py", "tests/test_rollout_cli.py", "tests/sim/test_peel.py", "tests/sim/test_chop.py",
-    "tests/nn/test_sparse_dense.py", "tests/test_short_runs.py", "tests/sim/test_rollout.py",
+    "tests/test_state_end_to_end.py", "tests/test_train_loop.py", "tests/test_interrupts.py", "tests/test_evaluate.py",
+    "tests/sim/test_wipe_general.py", "tests/sim/test_chop.py", "tests/sim/test_peel.py", "tests/test_nonfinite.py",
+    "tests/policy/test_policies.py", "tests/test_observe_act.py", "tests/nn/test_sparse_dense.py",
+    "tests/test_data_parallel.py", "tests/sim/test_wipe.py", "tests/test_flat_update.py", "tests/test_rollout_cli.py",
+    "tests/sim/test_state_observation.py", "tests/test_short_runs.py", "tests/sim/test_rollout.py",
 )
 
 

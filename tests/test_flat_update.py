@@ -67,7 +67,9 @@ def test_the_flat_update_is_the_tree_update_on_the_same_gradients():
         np.testing.assert_allclose(np.asarray(y, np.float64), np.asarray(x, np.float64), rtol=2e-6, atol=1e-9)
 
 
-@pytest.mark.parametrize("name", ["foar", "rise"])
+# FoAR's four compilations take ~3 min of a 2-core CPU (suite time): it runs with -m slow; RISE's gradients in
+# every run (the update itself: test_the_flat_update_is_the_tree_update_on_the_same_gradients)
+@pytest.mark.parametrize("name", [pytest.param("foar", marks=pytest.mark.slow), "rise"])
 def test_the_flat_train_step_trains_as_the_tree_step(name):
     """Loss and gradients through the flat params: the tree's, to float32 rounding (XLA compiles another
     program, whose reductions round differently); for FoAR, three train steps of each layout lose alike."""

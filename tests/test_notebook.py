@@ -46,8 +46,10 @@ def _stream_text(nb) -> str:
                    for output in cell.outputs if output.output_type == "stream")
 
 
-# 3-6 min on a 2-core CPU, nearly all of it compiling the simulator, train step and closed loop; it runs in
-# every run of the suite (CI included): the notebook is the library's face
+# 3-6 min on a 2-core CPU, nearly all of it compiling the simulator, train step and closed loop: a fifth of
+# the default suite's time, so it runs with -m slow (run it after any change to the notebook or the calls it
+# makes); test_notebook_is_stored_without_outputs runs every time
+@pytest.mark.slow
 def test_quickstart_notebook_runs(tmp_path, monkeypatch):
     out, work, jupyter = tmp_path / "out", tmp_path / "work", tmp_path / "jupyter"
     work.mkdir()

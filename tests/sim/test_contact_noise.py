@@ -43,6 +43,7 @@ def pair():
     return clean, noisy
 
 
+@pytest.mark.slow  # two compilations of the wipe collector (~2 min on a 2-core CPU)
 def test_only_contact_work_is_perturbed(pair):
     clean, noisy = pair
     for e in range(2):
