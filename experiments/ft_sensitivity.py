@@ -141,28 +141,23 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     from foarjax.common.atomic_io import write_json_atomic
-    from foarjax.data import load_to_device, open_dataset
-    from foarjax.data.pipeline import make_batch_sampler
-    from foarjax.evaluation.open_loop import evaluation_pipeline, spread_frames
+    from foarjax.data import open_dataset
+    from foarjax.evaluation.open_loop import frame_sampler, spread_frames, world_up
     from foarjax.runs.artifacts import load_trained_policy
-    from foarjax.training.inputs import STATE_LOOP_FIELDS
 
     trained = load_trained_policy(args.ckpt)
     if trained.pipeline_cfg.obs != "state":
         print(f"error: {args.ckpt} is a point-cloud policy; this measurement needs state observations", file=sys.stderr)
         return 2
     dataset = open_dataset(args.data, expected_task=trained.task)
-    fields = [f for f in dataset.fields if f in STATE_LOOP_FIELDS]
-    sampler = make_batch_sampler(load_to_device(dataset, fields), evaluation_pipeline(trained.pipeline_cfg),
-                                 trained.norm_stats)
+    sampler = frame_sampler(trained, dataset)
     valid = np.asarray(jax.device_get(sampler.valid_frames))
     in_phase = valid[np.asarray(dataset["phase"])[valid] == args.phase]
     if in_phase.size == 0:
         print(f"error: {args.data} has no frame of phase {args.phase}; pick another --phase", file=sys.stderr)
         return 2
     frames = spread_frames(in_phase, args.frames)
-    episode = np.searchsorted(np.asarray(dataset.episode_ends), frames, side="right")
-    up = jnp.asarray(np.asarray(dataset["cam_to_world"], np.float32)[episode, 2, :3])
+    up = jnp.asarray(world_up(dataset, frames))
     obs, _ = sampler.gather(jax.random.PRNGKey(0), jnp.asarray(frames))
     result = sensitivity(trained.policy.sample_fn(trained.policy_cfg), trained.params, trained.model_state,
                          dict(obs), up, trained.norm_stats, repeats=args.repeats)

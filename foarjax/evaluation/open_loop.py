@@ -37,6 +37,24 @@ def evaluation_pipeline(pipeline_cfg):
     return dataclasses.replace(pipeline_cfg, augment=aug)
 
 
+def frame_sampler(trained, dataset):
+    """The batch sampler over an open ``dataset`` that feeds ``trained`` its observations as in the closed
+    loop: the fields its observation mode reads (``LOOP_FIELDS`` or ``STATE_LOOP_FIELDS``), augmentation off."""
+    from foarjax.data import load_to_device
+    from foarjax.data.pipeline import make_batch_sampler
+    from foarjax.training.inputs import loop_fields
+
+    return make_batch_sampler(load_to_device(dataset, loop_fields(trained.pipeline_cfg.obs, dataset.fields)),
+                              evaluation_pipeline(trained.pipeline_cfg), trained.norm_stats)
+
+
+def world_up(dataset, frames: np.ndarray) -> np.ndarray:
+    """(K, 3) float32: the world's up axis in the camera frame of each global step in ``frames`` (row 2 of
+    its episode's camera-to-world rotation)."""
+    episode = np.searchsorted(np.asarray(dataset.episode_ends), frames, side="right")
+    return np.asarray(dataset["cam_to_world"], np.float32)[episode, 2, :3]
+
+
 def spread_frames(valid_frames: np.ndarray, count: int) -> np.ndarray:
     """``count`` (at most all) of the valid global step indices, evenly spaced, in dataset order."""
     valid = np.asarray(valid_frames)
@@ -56,19 +74,12 @@ def open_loop_errors(trained, dataset, *, frames: int = 256, batch: int = 32, se
     import jax
     import jax.numpy as jnp
 
-    from foarjax.data import load_to_device
     from foarjax.data.normalize import unnormalize_actions
-    from foarjax.data.pipeline import make_batch_sampler
     from foarjax.policy.validate import has_learned_predictor
 
     if frames < 1 or batch < 1:
         raise ValueError(f"frames and batch must be >= 1, got {frames} and {batch}")
-    from foarjax.training.inputs import LOOP_FIELDS, STATE_LOOP_FIELDS
-
-    wanted = STATE_LOOP_FIELDS if trained.pipeline_cfg.obs == "state" else LOOP_FIELDS
-    fields = [f for f in dataset.fields if f in wanted]
-    sampler = make_batch_sampler(load_to_device(dataset, fields), evaluation_pipeline(trained.pipeline_cfg),
-                                 trained.norm_stats)
+    sampler = frame_sampler(trained, dataset)
     chosen = spread_frames(jax.device_get(sampler.valid_frames), frames)
     sample = trained.policy.sample_fn(trained.policy_cfg)
     norm = trained.norm_stats
@@ -86,9 +97,7 @@ def open_loop_errors(trained, dataset, *, frames: int = 256, batch: int = 32, se
         return jax.device_get(sample_and_compare(trained.params, trained.model_state, obs, up, key))
 
     padded = np.concatenate([chosen, np.repeat(chosen[-1:], (-chosen.size) % batch)])
-    # world z in each frame's camera frame: row 2 of its episode's camera-to-world rotation
-    episode = np.searchsorted(np.asarray(dataset.episode_ends), padded, side="right")
-    up = np.asarray(dataset["cam_to_world"], np.float32)[episode, 2, :3]
+    up = world_up(dataset, padded)
     keys = jax.random.split(jax.random.PRNGKey(seed), padded.size // batch)
     parts = [one_batch(jnp.asarray(padded[i:i + batch]), jnp.asarray(up[i:i + batch]), keys[i // batch])
              for i in range(0, padded.size, batch)]

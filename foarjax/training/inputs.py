@@ -18,6 +18,12 @@ LOOP_FIELDS = ("rgb", "depth", "action", "ft", "ft_time", "ft_sensor_quat", "int
 STATE_LOOP_FIELDS = ("state", "action", "ft", "ft_time", "ft_sensor_quat", "cam_to_world")
 
 
+def loop_fields(obs: str, available) -> list[str]:
+    """The fields of a dataset (``available``, in its order) that the loop reads for observation mode ``obs``."""
+    wanted = STATE_LOOP_FIELDS if obs == "state" else LOOP_FIELDS
+    return [f for f in available if f in wanted]
+
+
 def make_sampler_step(sampler, mesh, batch_size: int, data_key: jax.Array):
     """-> (jitted ``(data, step) -> batch`` with the batch split over the mesh, ``data`` replicated on it).
 
@@ -46,8 +52,7 @@ def make_loop_functions(cfgs, policy, dataset, norm_stats: dict, mesh, *, phase=
     from foarjax.data import load_to_device
     from foarjax.data.pipeline import make_batch_sampler
 
-    wanted = STATE_LOOP_FIELDS if cfgs.pipeline.obs == "state" else LOOP_FIELDS
-    device_data = load_to_device(dataset, [f for f in dataset.fields if f in wanted])
+    device_data = load_to_device(dataset, loop_fields(cfgs.pipeline.obs, dataset.fields))
     phase("upload_s")
     layout = None
     if cfgs.pipeline.obs == "state" and cfgs.pipeline.augment.state_motion:
