@@ -23,11 +23,15 @@ def test_table_gives_ratios_only_where_both_sides_ran():
         "anchor": {"rc": 0, "samples_per_s": 2000.0, "sample_ms": 13.0},
         "paper": {"rc": 0, "samples_per_s": 3000.0, "sample_ms": 5.5},
         "small": {"rc": 124, "foar": {"rc": 124}, "rise": {"rc": 0, "samples_per_s": 4000.0, "step_ms": 16.0}},
+        "flat": {"rc": 0, "foar": {"rc": 0, "samples_per_s": 3200.0, "step_ms": 20.0},
+                 "rise": {"rc": 0, "samples_per_s": 6400.0, "step_ms": 10.0}, "foar_over_rise": 2.0},
         "demos": {"skipped": "no time left"},
         "eval1000": {"rc": 0, "episodes": 1000, "compile_s": 60.0, "run_s": 100.5}}}
     table = speed_rows.table(result)
     assert "| paper / anchor, train | 1.50× |" in table
     assert "| FoAR / RISE step time, small | – |" in table and "| RISE small train samples/s | 4,000 |" in table
+    assert "| FoAR / RISE step time, small, flat layout | 2.00 |" in table
+    assert "| RISE small train samples/s, flat layout | 6,400 |" in table
     assert "| 1000 evaluation episodes, compile included (s) | 160.5 |" in table
     assert "skipped: demos: no time left" in table and "failed: small: rc 124" in table
 

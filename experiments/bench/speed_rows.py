@@ -11,6 +11,7 @@ rows (in this order):
   paper     experiments/bench/policy.py, FoAR `paper`, batch 240, 20 000 points: train samples/s, batch-1
             sample ms (the ratios to the anchor are printed when both ran)
   small     the same for FoAR and RISE `small` at batch 64, 12 288 points: samples/s and FoAR/RISE step time
+  flat      the small row with the train state in the flat layout (--flat-update, TrainConfig.flat_update)
   demos     50 wipe demos (`foarjax.demos`, batch 50) into a fresh persistent compilation cache, then again
             from the warm cache: total seconds each
   compile   `foarjax.train` FoAR `small`, 3 steps on --data, fresh cache then warm: the first step's seconds
@@ -35,9 +36,9 @@ ROOT = os.path.dirname(os.path.dirname(HERE))
 sys.path.insert(0, ROOT)
 from foarjax.common.atomic_io import write_json_atomic  # noqa: E402
 
-ROWS = ("anchor", "paper", "small", "demos", "compile", "eval1000")
+ROWS = ("anchor", "paper", "small", "flat", "demos", "compile", "eval1000")
 # each row's own cap (s): a row that hangs or runs slow takes only its share of the job
-ROW_CAPS = {"anchor": 150, "paper": 150, "small": 200, "demos": 240, "compile": 300, "eval1000": 240}
+ROW_CAPS = {"anchor": 150, "paper": 150, "small": 200, "flat": 200, "demos": 240, "compile": 300, "eval1000": 240}
 
 
 def sizes(quick: bool) -> dict:
@@ -69,11 +70,13 @@ def first_step_s(text: str) -> float | None:
     return float(found.group(1)) if found else None
 
 
-def policy_row(policy: str, size: tuple, repeats: int, samples: int, out: str, cap: float) -> dict:
+def policy_row(policy: str, size: tuple, repeats: int, samples: int, out: str, cap: float,
+               flat: bool = False) -> dict:
     preset, batch, points = size
     code, wall, text = run([sys.executable, "experiments/bench/policy.py", "--policy", policy, "--preset", preset,
                             "--batch", str(batch), "--points", str(points), "--repeats", str(repeats),
-                            "--sample-repeats", str(samples), "--sparse-points", "--out", out], cap)
+                            "--sample-repeats", str(samples), "--sparse-points", "--out", out]
+                           + ["--flat-update"] * flat, cap)
     if code != 0 or not os.path.exists(out):
         return {"rc": code, "wall_s": wall, "log_tail": text[-800:]}
     res = json.load(open(out))
@@ -99,11 +102,11 @@ def measure(row: str, args, size: dict, work: str, cap: float, done: dict) -> di
         return {"rc": 0, "wall_s": wall, "samples_per_s": train.get("samples_per_s"), "sample_ms": infer.get("ms")}
     if row == "paper":
         return policy_row("foar", size["paper"], size["repeats"], 20, os.path.join(work, "paper.json"), cap)
-    if row == "small":
+    if row in ("small", "flat"):
         out = {}
         for policy in ("foar", "rise"):
-            out[policy] = policy_row(policy, size["small"], 2 * size["repeats"], 20,
-                                     os.path.join(work, f"small_{policy}.json"), cap / 2)
+            out[policy] = policy_row(policy, size["small"], 2 * size["repeats"], 20 if row == "small" else 0,
+                                     os.path.join(work, f"{row}_{policy}.json"), cap / 2, flat=row == "flat")
         if "step_ms" in out["foar"] and "step_ms" in out["rise"]:
             out["foar_over_rise"] = out["foar"]["step_ms"] / out["rise"]["step_ms"]
         out["rc"] = max(out["foar"]["rc"], out["rise"]["rc"])
@@ -165,6 +168,9 @@ def table(result: dict) -> str:
     add("RISE small train samples/s", get("small", "rise", "samples_per_s"), "{:,.0f}")
     add("FoAR / RISE step time, small", get("small", "foar_over_rise"), "{:.2f}")
     add("FoAR small batch-1 sample (ms)", get("small", "foar", "sample_ms"), "{:.2f}")
+    add("FoAR small train samples/s, flat layout", get("flat", "foar", "samples_per_s"), "{:,.0f}")
+    add("RISE small train samples/s, flat layout", get("flat", "rise", "samples_per_s"), "{:,.0f}")
+    add("FoAR / RISE step time, small, flat layout", get("flat", "foar_over_rise"), "{:.2f}")
     add("demos, cold cache (s)", get("demos", "cold", "wall_s"), "{:.1f}")
     add("demos, warm cache (s)", get("demos", "warm", "wall_s"), "{:.1f}")
     add("FoAR first step, cold cache (s)", get("compile", "cold", "first_step_s"), "{:.1f}")
