@@ -26,48 +26,51 @@
 #   EXPERT (the demos' scripted expert, foarjax.demos --expert: true (default) or ft; with ft the demos go into
 #   data/T-state-ft and the runs into runs/T-P-state-ft, so both studies can live side by side; any other
 #   value only names the folders, e.g. EXPERT=ft-cn2 trains on data/T-state-ft-cn2 made beforehand with
-#   `python -m foarjax.demos --expert ft --contact-noise-mm 2 --no-render --out data/T-state-ft-cn2`).
+#   `python -m foarjax.demos --expert ft --contact-noise-mm 2 --no-render --out data/T-state-ft-cn2`),
+#   SEED (the training seed, default 0; another seed S trains into runs/T-P-state<EXPERT suffix>-sS, the
+#   demos stay the same).
 source "$(dirname "$0")/job_setup.sh"
 EXPERT=${EXPERT:-true}; sfx=""; [ "$EXPERT" != true ] && sfx=-$EXPERT
+SEED=${SEED:-0}; rsfx=$sfx; [ "$SEED" != 0 ] && rsfx=$sfx-s$SEED
 
 for st in "$@"; do
   log "stage $st (left $(left) s)"
   IFS=: read -r kind t p x y <<< "$st"
-  run=runs/$t-$p-state$sfx; data=data/$t-state$sfx
+  run=runs/$t-$p-state$rsfx; data=data/$t-state$sfx
   case $kind in
     demos) make_demos "$data" "$t" --no-render --expert "$EXPERT" ;;
     train)
       if [ -d "$run/checkpoints" ] && [ "${RESUME:-0}" = 1 ]; then
-        python3 -m foarjax.train --out "$run" --resume --time-limit "${TL:-240}" --quiet >> "$R/train_$t-$p$sfx.log" 2>&1
+        python3 -m foarjax.train --out "$run" --resume --time-limit "${TL:-240}" --quiet >> "$R/train_$t-$p$rsfx.log" 2>&1
         log "train (resumed) rc=$?"
       elif [ -d "$run/checkpoints" ]; then log "run $run exists, reused"; else
         python3 -m foarjax.train --task "$t" --policy "$p" --preset state --steps "${x:-${STEPS:-6000}}" \
           --data "$data" --out "$run" --train.ema=True --ckpt-every 1000 --ckpt-min-seconds 0 \
-          --run.keep_last=20 --log-every 100 --time-limit "${TL:-240}" --seed 0 --quiet ${TRAIN_ARGS:-} \
-          > "$R/train_$t-$p$sfx.log" 2>&1
+          --run.keep_last=20 --log-every 100 --time-limit "${TL:-240}" --seed "$SEED" --quiet ${TRAIN_ARGS:-} \
+          > "$R/train_$t-$p$rsfx.log" 2>&1
         log "train rc=$?"; fi
-      tail -12 "$R/train_$t-$p$sfx.log"
-      mkdir -p "$R/$t-$p$sfx"; cp "$run/config.json" "$run/metrics.jsonl" "$run/loss.png" "$R/$t-$p$sfx/" 2>/dev/null ;;
+      tail -12 "$R/train_$t-$p$rsfx.log"
+      mkdir -p "$R/$t-$p$rsfx"; cp "$run/config.json" "$run/metrics.jsonl" "$run/loss.png" "$R/$t-$p$rsfx/" 2>/dev/null ;;
     eval)
       mode=${x:-on}; eps=${y:-200}; ev=eval-$mode-$eps
       python3 -m foarjax.rollout --ckpt "$run" --episodes "$eps" --batch "${BATCH:-$eps}" --reactive "$mode" \
-        --seed "${EVAL_SEED:-0}" --videos 0 --out "$run/$ev" --quiet > "$R/${ev}_$t-$p$sfx.log" 2>&1
-      log "eval rc=$?"; tail -24 "$R/${ev}_$t-$p$sfx.log"
-      mkdir -p "$R/$t-$p$sfx/$ev"; cp "$run/$ev/metrics.json" "$R/$t-$p$sfx/$ev/" 2>/dev/null
+        --seed "${EVAL_SEED:-0}" --videos 0 --out "$run/$ev" --quiet > "$R/${ev}_$t-$p$rsfx.log" 2>&1
+      log "eval rc=$?"; tail -24 "$R/${ev}_$t-$p$rsfx.log"
+      mkdir -p "$R/$t-$p$rsfx/$ev"; cp "$run/$ev/metrics.json" "$R/$t-$p$rsfx/$ev/" 2>/dev/null
       if [ "$t" = wipe ]; then
-        python3 experiments/eval_breakdown.py "$run/$ev/metrics.json" --out "$R/$t-$p$sfx/$ev/breakdown.json" \
-          > "$R/$t-$p$sfx/$ev/breakdown.md" 2>&1; cat "$R/$t-$p$sfx/$ev/breakdown.md"; fi ;;
+        python3 experiments/eval_breakdown.py "$run/$ev/metrics.json" --out "$R/$t-$p$rsfx/$ev/breakdown.json" \
+          > "$R/$t-$p$rsfx/$ev/breakdown.md" 2>&1; cat "$R/$t-$p$rsfx/$ev/breakdown.md"; fi ;;
     curve)
       eps=${x:-200}
       python3 experiments/learning_curve.py "$run" --episodes "$eps" --batch "${BATCH:-$eps}" --seed "${EVAL_SEED:-0}" \
-        --out "$R/$t-$p$sfx/curve.json" > "$R/curve_$t-$p$sfx.log" 2>&1
-      log "curve rc=$?"; tail -12 "$R/curve_$t-$p$sfx.log" ;;
+        --out "$R/$t-$p$rsfx/curve.json" > "$R/curve_$t-$p$rsfx.log" 2>&1
+      log "curve rc=$?"; tail -12 "$R/curve_$t-$p$rsfx.log" ;;
     export)
-      rm -rf "exports/$t/$p-state$sfx"; mkdir -p "exports/$t"
-      python3 -m foarjax.export --ckpt "$run" --out "exports/$t/$p-state$sfx" > "$R/export_$t-$p$sfx.log" 2>&1
-      log "export rc=$?"; tail -3 "$R/export_$t-$p$sfx.log"
-      tar czf "export_${t}_$p$sfx.tgz" -C exports "$t/$p-state$sfx"
-      split_parts "export_${t}_$p$sfx.tgz" ;;
+      rm -rf "exports/$t/$p-state$rsfx"; mkdir -p "exports/$t"
+      python3 -m foarjax.export --ckpt "$run" --out "exports/$t/$p-state$rsfx" > "$R/export_$t-$p$rsfx.log" 2>&1
+      log "export rc=$?"; tail -3 "$R/export_$t-$p$rsfx.log"
+      tar czf "export_${t}_$p$rsfx.tgz" -C exports "$t/$p-state$rsfx"
+      split_parts "export_${t}_$p$rsfx.tgz" ;;
     bench)
       python3 experiments/bench/policy.py --policy "$p" --preset state --state-task "$t" --batch "${x:-256}" \
         --sample-repeats 50 --out "$R/bench_${t}_$p.json" > "$R/bench_$t-$p.log" 2>&1
