@@ -93,8 +93,12 @@ def test_shapes_and_finite_metrics(reactive_run):
         assert np.all(np.isfinite(value)), name
     traj = out["trajectory"]
     assert traj["action"].shape == (2, STEPS, 10)
-    for name in ("phi", "phi_pred", "force_norm", "torque_norm", "valid", "shifted", "use_contact", "progress"):
+    for name in ("phi", "phi_pred", "force_norm", "torque_norm", "valid", "shifted", "use_contact", "progress",
+                 "protective_stop"):
         assert traj[name].shape == (2, STEPS), name
+    # the measured TCP follows the executed target (the stand-in chunk rises 2 cm, slowly)
+    assert traj["tcp_pos"].shape == (2, STEPS, 3)
+    assert np.max(np.abs(traj["tcp_pos"][:, -1] - traj["action"][:, -1, :3])) < 0.01
     assert np.all(np.isfinite(traj["action"])) and np.all(traj["valid"])
     frames = out["frames"]
     assert frames.shape == (1, 3, CAMERA.height, CAMERA.width, 3) and frames.dtype == np.uint8

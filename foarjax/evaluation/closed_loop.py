@@ -213,7 +213,9 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> ClosedLoop:
     diagnostics: ``task.episode_diagnostics`` of the final state (B,) each (wipe: grasp_height).
     trajectory (B, T) unless noted: phi (the φ Algorithm 1 used, after the mode's override), phi_pred
     (raw prediction), force_norm, torque_norm (latest tared sample, N and N·m), action (B, T, 10) executed
-    world target, valid (a chunk covered the step), shifted, use_contact, progress; inferred (T,) bool.
+    world target, valid (a chunk covered the step), shifted, use_contact, progress, tcp_pos (B, T, 3) the
+    measured TCP position (world, m), protective_stop (1 from the step the arm's protective stop latched; 0
+    for tasks without one); inferred (T,) bool.
     frames: (B_v, F, H, W, 3) uint8 for the first ``video_episodes`` envs; inference_count () int32;
     ft_history: (B, T_o, 6) final history (camera frame, N, N·m); ft_samples (B, T, 10, 6) with record_ft.
     See ``ClosedLoop`` for compiling ahead. With ``eval_cfg.steps_per_call``
@@ -260,7 +262,9 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> ClosedLoop:
         record = {"phi": ctrl.phi, "phi_pred": carry.phi_pred, "force_norm": jnp.linalg.norm(latest[:, :3], axis=-1),
                   "torque_norm": jnp.linalg.norm(latest[:, 3:], axis=-1), "action": action, "valid": valid,
                   "shifted": ctrl.shifted, "use_contact": ctrl.use_contact,
-                  "progress": states.metrics["progress"], "inferred": inferred}
+                  "progress": states.metrics["progress"], "inferred": inferred,
+                  "tcp_pos": states.data.site_xpos[:, task.robot.tcp_site],
+                  "protective_stop": states.metrics.get("protective_stop", jnp.zeros_like(states.metrics["progress"]))}
         if eval_cfg.record_ft:
             record["ft_samples"] = ft_camera
         return carry, record
