@@ -52,6 +52,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="perturb the executed target's height during contact work by this std (mm), recording "
                              "the expert's own actions: with --expert ft the demos show its force corrections "
                              "(default 0: none)")
+    parser.add_argument("--put-down", default="memory", choices=("memory", "feel"),
+                        help="wipe with --expert ft: how the expert puts the eraser down: memory (at the height "
+                             "corrected by the grasp error it measured on the board; default) or feel (it lowers "
+                             "slowly until the wrist F/T feels the table, as it finds the board)")
     parser.add_argument("--max-steps", type=int, default=None,
                         help="cap the episode length in control steps at 10 Hz (default: the task's)")
     parser.add_argument("--camera", default=None, metavar="WxH", help="camera resolution, e.g. 64x48 (default: the task's, 128x96)")
@@ -72,7 +76,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.request = DemoRequest(
             task=args.task, num=args.num, out=args.out, seed=args.seed, batch=args.batch, render=not args.no_render,
             disturbance=args.disturbance, expert=args.expert, max_steps=args.max_steps, camera=camera,
-            contact_noise=args.contact_noise_mm / 1000.0,
+            contact_noise=args.contact_noise_mm / 1000.0, put_down=args.put_down,
             overwrite=args.overwrite, steps_per_call=args.steps_per_call, progress=not args.quiet).checked()
     except ValueError as err:
         parser.error(str(err))

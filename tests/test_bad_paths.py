@@ -67,6 +67,16 @@ def test_demos_with_a_contact_noise_out_of_range_is_one_line(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_demos_put_down_by_feel_without_the_ft_expert_is_one_line(tmp_path, capsys):
+    out = tmp_path / "data"
+    with pytest.raises(SystemExit) as stop:
+        demos.main(["--task", "wipe", "--num", "1", "--out", str(out), "--put-down", "feel", "--quiet"])
+    assert stop.value.code == 2
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "error" in line]
+    assert len(err) == 1 and "--put-down feel needs --expert ft on wipe or wipe_general" in err[0]
+    assert not out.exists()
+
+
 def test_open3d_without_libusb_gets_a_one_line_hint_and_an_ascii_cloud(tmp_path, monkeypatch):
     import numpy as np
 

@@ -152,12 +152,14 @@ def test_tiny_end_to_end_run_is_valid_and_bit_identical(tmp_path, capsys, monkey
     assert not os.path.exists(tmp_path / "b" / "preview")
 
 
-@pytest.mark.parametrize("expert, overrides, noise_mm", [("true", None, 0.0), ("ft", {"grasp_knowledge": "ft"}, 0.0),
-                                                   ("ft", {"grasp_knowledge": "ft"}, 2.0)])
-def test_expert_choice_reaches_the_collector_and_the_dataset(tmp_path, monkeypatch, expert, overrides, noise_mm):
+@pytest.mark.parametrize("expert, overrides, noise_mm, put_down", [
+    ("true", None, 0.0, "memory"), ("ft", {"grasp_knowledge": "ft"}, 0.0, "memory"),
+    ("ft", {"grasp_knowledge": "ft"}, 2.0, "memory"), ("ft", {"grasp_knowledge": "ft", "put_down": "feel"}, 0.0, "feel")])
+def test_expert_choice_reaches_the_collector_and_the_dataset(tmp_path, monkeypatch, expert, overrides, noise_mm,
+                                                             put_down):
     """--expert picks the scripted expert's grasp_knowledge (the default runs it without overrides, so older
     datasets regenerate unchanged) and is written into the dataset's generator config; --contact-noise-mm
-    reaches the collector in metres and is recorded only when set."""
+    reaches the collector in metres and is recorded only when set; so is --put-down feel."""
     from foarjax.data import open_dataset
     from foarjax.sim import rollout
 
@@ -169,13 +171,14 @@ def test_expert_choice_reaches_the_collector_and_the_dataset(tmp_path, monkeypat
 
     monkeypatch.setattr(rollout, "make_collector", fake_collector)
     args = demos.parse_args(["--num", "2", "--no-render", "--expert", expert, "--out", str(tmp_path / "d"), "--quiet",
-                             "--contact-noise-mm", str(noise_mm)])
+                             "--contact-noise-mm", str(noise_mm), "--put-down", put_down])
     summary = generate.generate_demos(args.request)
     assert seen == {"render": False, "overrides": overrides, "contact_noise": pytest.approx(noise_mm / 1000)}
     assert summary["expert"] == expert
     config = open_dataset(tmp_path / "d").meta["generator_config"]
     assert config["expert"] == expert
     assert config.get("contact_noise") == (pytest.approx(noise_mm / 1000) if noise_mm else None)
+    assert config.get("put_down") == (None if put_down == "memory" else put_down)
 
 
 def test_unknown_expert_is_one_clear_error(capsys):
@@ -184,3 +187,7 @@ def test_unknown_expert_is_one_clear_error(capsys):
     assert "--expert" in capsys.readouterr().err
     with pytest.raises(ValueError, match="--expert must be one of true, nominal, ft"):
         generate.DemoRequest(expert="oracle").checked()
+    with pytest.raises(ValueError, match="--put-down feel needs --expert ft on wipe"):
+        generate.DemoRequest(expert="true", put_down="feel").checked()
+    with pytest.raises(ValueError, match="--put-down feel needs --expert ft on wipe"):
+        generate.DemoRequest(task="peel", expert="ft", put_down="feel").checked()

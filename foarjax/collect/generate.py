@@ -27,9 +27,12 @@ class DemoRequest:
     ``max_steps`` caps the episode in 10 Hz control steps; ``steps_per_call`` splits the jitted loop;
     ``expert`` is the expert's ``grasp_knowledge``: "true" (it knows the grasp offset), "nominal" (it assumes
     the nominal grasp) or "ft" (it finds contact with the wrist F/T and regulates the force: every decision
-    from what a force-aware policy can observe too; docs/decisions/data.md). ``contact_noise`` (m): std of a
+    from what a force-aware policy can observe too, except on wipe the put-down height unless
+    ``put_down="feel"``; docs/decisions/data.md). ``contact_noise`` (m): std of a
     perturbation of the executed target's height during contact work, the recorded actions staying the
-    expert's (``foarjax.sim.rollout``; 0 = none)."""
+    expert's (``foarjax.sim.rollout``; 0 = none). ``put_down`` ("memory" | "feel", wipe tasks with
+    ``expert="ft"`` only): the F/T expert puts the eraser down at the height corrected by the grasp error it
+    measured on the board, or lowers it until the F/T feels the table (``ExpertConfig.put_down``)."""
     task: str = "wipe"
     num: int = 8
     out: Optional[str] = None
@@ -43,6 +46,7 @@ class DemoRequest:
     steps_per_call: Optional[int] = None
     expert: str = "true"
     contact_noise: float = 0.0
+    put_down: str = "memory"
     progress: bool = True
 
     def checked(self) -> "DemoRequest":
@@ -60,6 +64,11 @@ class DemoRequest:
             raise ValueError(f"--expert must be one of {', '.join(EXPERTS)}, got {self.expert!r}")
         if not 0.0 <= self.contact_noise <= 0.02:
             raise ValueError(f"--contact-noise-mm must be between 0 and 20 mm, got {self.contact_noise * 1e3:g}")
+        if self.put_down not in ("memory", "feel"):
+            raise ValueError(f"--put-down must be memory or feel, got {self.put_down!r}")
+        if self.put_down == "feel" and (self.expert != "ft" or self.task not in ("wipe", "wipe_general")):
+            raise ValueError(f"--put-down feel needs --expert ft on wipe or wipe_general, got --expert "
+                             f"{self.expert} on {self.task}")
         if self.disturbance != "none" and self.task != "wipe_general":
             raise ValueError(f"--disturbance {self.disturbance} applies to wipe_general only, not {self.task}")
         if self.camera is not None and (len(self.camera) != 2 or min(self.camera) < 1):
@@ -162,11 +171,15 @@ def generate_demos(request: DemoRequest) -> dict:
     }
     if request.contact_noise > 0:  # datasets without it stay what they were
         generator_config["contact_noise"] = request.contact_noise
+    if request.put_down != "memory":
+        generator_config["put_down"] = request.put_down
     with DatasetWriter(request.out, task=request.task, generator_config=generator_config,
                        overwrite=request.overwrite) as writer:
         steps = min(request.max_steps or task.cfg.episode_steps, task.cfg.episode_steps)
         # the default expert runs with no overrides, so its datasets stay what they were before ``expert``
         overrides = None if request.expert == "true" else {"grasp_knowledge": request.expert}
+        if request.put_down != "memory":
+            overrides["put_down"] = request.put_down
         rollout = make_collector(task, render=request.render, expert_overrides=overrides, steps=steps,
                                  steps_per_call=request.steps_per_call, contact_noise=request.contact_noise)
         setup_s = time.perf_counter() - start

@@ -85,6 +85,20 @@ class ExpertConfig:
     ft_target_force: float = 10.0
     ft_gain: float = 0.001  # m per (N·s) of force error
     ft_depth_window: Vec2 = (-0.01, 0.005)  # allowed depth around the found contact
+    # How the F/T expert puts the eraser down. "memory": at the table height corrected by the grasp-height
+    # error it measured on the board, many seconds earlier (beyond the 2 s F/T history a policy sees).
+    # "feel": from the nominal grasp, as it found the board: at the free speed down to ``place_search_start``
+    # above the believed put-down height, then at ``place_search_speed`` until the vertical force passes
+    # ``ft_contact_force`` (or ``place_search_depth`` below the believed height), and it opens there: every
+    # decision from the state and the F/T history. The other experts ignore it.
+    put_down: Literal["memory", "feel"] = "memory"
+    place_search_start: float = 0.03
+    place_search_speed: float = 0.01
+    place_search_depth: float = 0.03
+
+    def __post_init__(self):
+        if self.put_down not in ("memory", "feel"):
+            raise ValueError(f"ExpertConfig.put_down must be 'memory' or 'feel', got {self.put_down!r}")
 
 
 def default_expert_config() -> ExpertConfig:
@@ -137,6 +151,7 @@ def init_expert(key, task, state, cfg: ExpertConfig = ExpertConfig()) -> dict:
         "place_yaw": eraser_yaw,
         "depth": jnp.asarray(cfg.hover, jnp.float32), "depth_contact": jnp.zeros(()), "path_s": jnp.zeros(()),
         "tare": jnp.zeros(3), "contact_found": jnp.zeros((), bool),
+        "place_hold": jnp.zeros(3),  # TCP target where the put-down ended (``put_down="feel"``)
         # the lift starts from ``lift_from`` (TCP, m) and rises at least ``lift_min``: the grasp, or where the
         # expert turned back to the board with the eraser in hand
         "lift_from": grasp_point, "lift_min": jnp.asarray(cfg.lift_rise, jnp.float32),
@@ -267,14 +282,19 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     place_rot = _rotz(es["place_yaw"])
     # The F/T expert has measured its grasp-height error where the pad met the board (the believed depth at
     # first contact, along the eraser's axis); it corrects the put-down height by it. The others do not.
-    height_error = jnp.where(es["contact_found"], es["depth_contact"], 0.0) if cfg.grasp_knowledge == "ft" else 0.0
+    feel = cfg.grasp_knowledge == "ft" and cfg.put_down == "feel"
+    memory = cfg.grasp_knowledge == "ft" and not feel
+    height_error = jnp.where(es["contact_found"], es["depth_contact"], 0.0) if memory else 0.0
     place_xyz = jnp.concatenate([_place_spot(task, es, board_pos, board_rot, cfg), jnp.array([0.004]) + height_error])
     tcp_place, tcp_place_rot = _tcp_for_pad(task, place_xyz, place_rot, believed_pos, believed_rot)
     tcp_above_place = tcp_place + up * jnp.maximum(0.08, clear_z - place_xyz[2])
 
+    # feeling for the table: the search goes below the believed height; the gripper opens where it was felt
+    place_goal = tcp_place - up * cfg.place_search_depth if feel else tcp_place
+    released = es["place_hold"] if feel else tcp_place
     goal_pos = jnp.stack([grasp_point + up * 0.08, grasp_point, grasp_point, lift_from + up * lift,
-                          tcp_above_board, tcp_hover, tcp_press, tcp_press, tcp_lift, tcp_above_place, tcp_place,
-                          tcp_place, tcp_place + up * 0.1, tcp_place + up * 0.1])
+                          tcp_above_board, tcp_hover, tcp_press, tcp_press, tcp_lift, tcp_above_place, place_goal,
+                          released, released + up * 0.1, released + up * 0.1])
     goal_rot = jnp.stack([grasp_rot] * 4 + [tcp_board_rot] * 5 + [tcp_place_rot] * 5)
     goal_width = jnp.array([open_width, open_width, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, open_width,
                             open_width, open_width])
@@ -285,6 +305,8 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     lift_speed = jnp.where(target[2] > lift_from[2] + cfg.slow_lift, fast, slow)
     lift_board_speed = jnp.where(jnp.dot(target[:3] - tcp_press, normal) > cfg.slow_lift, fast, slow)
     lower_speed = jnp.where(target[2] > tcp_place[2] + cfg.slow_lift, fast, slow)
+    if feel:  # exactly down to the search's start at the free speed, then the search speed
+        lower_speed = jnp.clip((target[2] - tcp_place[2] - cfg.place_search_start) / dt, cfg.place_search_speed, fast)
     speed = jnp.stack([es["free_speed"], es["approach_speed"], es["approach_speed"], lift_speed,
                        es["free_speed"], es["approach_speed"], jnp.inf, jnp.inf, lift_board_speed,
                        es["free_speed"], lower_speed, es["approach_speed"], es["approach_speed"],
@@ -350,14 +372,20 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     back_sub = jnp.where(near, DESCEND_BOARD, jnp.where(sub == LIFT_BOARD, HOVER, LIFT))
     new_depth = jnp.where(back & near, depth + rise, new_depth)
 
-    advance = jnp.select([sub == DESCEND_BOARD, sub == WIPE, sub == DONE], [descend_done, wipe_done, False],
-                         reached & waited)
+    # the put-down by feel ends where the table pushes back (the force along up, against the hover's tare)
+    felt = feel & (sub == DESCEND_PLACE) & (jnp.dot(tare - force_world, up) > cfg.ft_contact_force)
+    place_done = felt | reached if feel else reached & waited
+    pos = jnp.where(felt, target[:3], pos)  # hold the target that met the table
+    place_hold = jnp.where((sub == DESCEND_PLACE) & place_done, pos, es["place_hold"])
+    advance = jnp.select([sub == DESCEND_BOARD, sub == WIPE, sub == DESCEND_PLACE, sub == DONE],
+                         [descend_done, wipe_done, place_done, False], reached & waited)
     new_sub = jnp.minimum(sub + advance.astype(jnp.int32), DONE)
     new_sub = jnp.where(back, back_sub, new_sub)
     width = goal_width[sub]
     action = jnp.concatenate([pos, matrix_to_rotation_6d(rot), width[None]])
     es = dict(es, subphase=new_sub, wait=jnp.where(advance | back | ~reached, 0, es["wait"] + 1), target=action,
               depth=new_depth, depth_contact=depth_contact, contact_found=found & ~back, tare=tare, path_s=path_s,
+              place_hold=place_hold,
               ink_count=ink_count, pass_erased=pass_erased | back, rewritten=rewritten & ~back,
               pass_base=jnp.where(back | more_ink, jnp.floor(path_s / path_length), es["pass_base"]),
               lift_from=jnp.where(back, pos, es["lift_from"]), lift_min=jnp.where(back, 0.0, es["lift_min"]))
