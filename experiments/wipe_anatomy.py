@@ -79,8 +79,11 @@ def summarize(xyz_board: np.ndarray, force: np.ndarray, args, half_size, rows: i
             "row_share": shares.tolist(), "x_mm_p5_p95": [x_low, x_high]}
 
 
-def demo_tracks(dataset, layout: dict, rot6d_to_matrix) -> tuple[np.ndarray, np.ndarray]:
-    """The demonstrations' TCP in the board frame (E, T_max, 3), NaN-padded, and tared force (E, T_max)."""
+def demo_tracks(dataset, layout, rot6d_to_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """The demonstrations' TCP in the board frame (E, T_max, 3), NaN-padded, and tared force (E, T_max);
+    ``layout``: the task's ``state_layout()``."""
+    from foarjax.data.augment import state_part
+
     state = np.asarray(dataset["state"])
     ends = np.asarray(dataset["episode_ends"])
     ft, ft_ends = np.asarray(dataset["ft"]), np.asarray(dataset["ft_episode_ends"])
@@ -91,21 +94,14 @@ def demo_tracks(dataset, layout: dict, rot6d_to_matrix) -> tuple[np.ndarray, np.
     start, ft_start = 0, 0
     for e, (end, ft_end) in enumerate(zip(ends, ft_ends)):
         s = state[start:end]
-        rot = np.asarray(rot6d_to_matrix(s[:, layout["object_rot6d"]][:, :6]))
-        xyz[e, :end - start] = board_frame(s[:, layout["tcp_pos"]], s[:, layout["object_pos"]][:, :3], rot)
+        rot = np.asarray(rot6d_to_matrix(state_part(s, layout, "object_rot6d")[:, :6]))
+        xyz[e, :end - start] = board_frame(state_part(s, layout, "tcp_pos"), state_part(s, layout, "object_pos")[:, :3],
+                                           rot)
         samples = ft[ft_start:ft_end]
         newest = samples[per_step - 1::per_step, :3]  # the last sample of each control step
         force[e, :end - start] = np.linalg.norm(newest - samples[0, :3], axis=-1)[:end - start]
         start, ft_start = end, ft_end
     return xyz, force
-
-
-def layout_slices(layout) -> dict:
-    out, i = {}, 0
-    for name, size in layout:
-        out[name] = slice(i, i + size)
-        i += size
-    return out
 
 
 def _num(value) -> str:
@@ -155,6 +151,7 @@ def main(argv=None) -> int:
     from foarjax.common.atomic_io import write_json_atomic
     from foarjax.common.geometry import rotation_6d_to_matrix
     from foarjax.data import open_dataset
+    from foarjax.data.augment import state_part
     from foarjax.evaluation.closed_loop import EvalConfig, episode_keys, evaluate, make_eval_task, reactive_config
     from foarjax.runs.artifacts import load_trained_policy
     from foarjax.sim.experts.wipe import ExpertConfig
@@ -176,10 +173,10 @@ def main(argv=None) -> int:
     traj, metrics = out["trajectory"], out["metrics"]
     # the boards of the evaluated episodes, from their reset states (closed_loop: reset key = split(key)[0])
     keys = episode_keys(args.seed, -(-args.episodes // batch) * batch)[:args.episodes]
-    layout = layout_slices(task.state_layout())
+    layout = task.state_layout()
     raw = np.asarray(jax.jit(jax.vmap(lambda k: task.observe_state(task.reset(jax.random.split(k)[0]))))(keys))
-    board_pos = raw[:, layout["object_pos"]][:, None, :3]
-    board_rot = np.asarray(rotation_6d_to_matrix(raw[:, layout["object_rot6d"]][:, :6]))[:, None]
+    board_pos = state_part(raw, layout, "object_pos")[:, None, :3]
+    board_rot = np.asarray(rotation_6d_to_matrix(state_part(raw, layout, "object_rot6d")[:, :6]))[:, None]
     xyz = board_frame(np.asarray(traj["tcp_pos"]), board_pos, board_rot)
     half = task.cfg.board_half_size
     on_board = over_board(xyz[..., :2], half, 0.02)

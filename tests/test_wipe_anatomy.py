@@ -60,7 +60,7 @@ def test_row_shares_bin_half_way_between_rows():
 
 
 def test_demo_tracks_tare_pad_and_pick_each_steps_newest_sample():
-    layout = anatomy.layout_slices((("tcp_pos", 3), ("object_pos", 3), ("object_rot6d", 6)))
+    layout = (("tcp_pos", 3), ("object_pos", 3), ("object_rot6d", 6))
     rot = _rot_z(0.3)
     six = np.asarray(matrix_to_rotation_6d(rot))
     lengths, per_step = (3, 2), 4
