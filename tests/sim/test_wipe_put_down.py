@@ -8,7 +8,7 @@ import pytest
 
 from foarjax import sim
 from foarjax.sim.experts import wipe as wipe_expert
-from tests.expert_episode import expert_episode_fn
+from expert_episode import expert_episode_fn
 
 # keys whose expert grasps the handle at the bottom (38 mm), middle (52 mm) and top (68 mm): the put-down
 # height the nominal grasp predicts is then 16 mm too high, about right, and 14 mm too low
