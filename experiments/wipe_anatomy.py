@@ -152,7 +152,8 @@ def main(argv=None) -> int:
     from foarjax.common.geometry import rotation_6d_to_matrix
     from foarjax.data import open_dataset
     from foarjax.data.augment import state_part
-    from foarjax.evaluation.closed_loop import EvalConfig, episode_keys, evaluate, make_eval_task, reactive_config
+    from foarjax.evaluation.closed_loop import (EvalConfig, evaluate, evaluated_keys, make_eval_task, reactive_config,
+                                                reset_and_render_keys)
     from foarjax.runs.artifacts import load_trained_policy
     from foarjax.sim.experts.wipe import ExpertConfig
 
@@ -171,10 +172,10 @@ def main(argv=None) -> int:
     task = make_eval_task(trained, cfg)
     out = evaluate(task, trained, cfg)
     traj, metrics = out["trajectory"], out["metrics"]
-    # the boards of the evaluated episodes, from their reset states (closed_loop: reset key = split(key)[0])
-    keys = episode_keys(args.seed, -(-args.episodes // batch) * batch)[:args.episodes]
+    # the boards of the evaluated episodes, from their reset states
+    reset_keys, _ = reset_and_render_keys(evaluated_keys(cfg)[:args.episodes])
     layout = task.state_layout()
-    raw = np.asarray(jax.jit(jax.vmap(lambda k: task.observe_state(task.reset(jax.random.split(k)[0]))))(keys))
+    raw = np.asarray(jax.jit(jax.vmap(lambda k: task.observe_state(task.reset(k))))(reset_keys))
     board_pos = state_part(raw, layout, "object_pos")[:, None, :3]
     board_rot = np.asarray(rotation_6d_to_matrix(state_part(raw, layout, "object_rot6d")[:, :6]))[:, None]
     xyz = board_frame(np.asarray(traj["tcp_pos"]), board_pos, board_rot)

@@ -15,7 +15,7 @@ import sys
 import time
 
 from foarjax import _xla_env
-from foarjax.collect.generate import EXPERTS, TASKS, DemoRequest
+from foarjax.collect.generate import EXPERTS, PUT_DOWNS, TASKS, DemoRequest
 from foarjax.common.disturbances import DISTURBANCE_CHOICES
 
 
@@ -52,7 +52,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="perturb the executed target's height during contact work by this std (mm), recording "
                              "the expert's own actions: with --expert ft the demos show its force corrections "
                              "(default 0: none)")
-    parser.add_argument("--put-down", default="memory", choices=("memory", "feel"),
+    parser.add_argument("--put-down", default="memory", choices=PUT_DOWNS,
                         help="wipe with --expert ft: how the expert puts the eraser down: memory (at the height "
                              "corrected by the grasp error it measured on the board; default) or feel (it lowers "
                              "slowly until the wrist F/T feels the table, as it finds the board)")

@@ -18,6 +18,8 @@ from foarjax.common.disturbances import disturbance_name
 TASKS = ("wipe", "wipe_general", "peel", "chop")  # the built-in ones (``sim.TASK_NAMES``, without importing MuJoCo)
 # what the scripted expert knows of the grasp offset (every built-in expert's ``grasp_knowledge``)
 EXPERTS = ("true", "nominal", "ft")
+# how the wipe F/T expert puts the eraser down (the wipe expert's ``ExpertConfig.put_down``)
+PUT_DOWNS = ("memory", "feel")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,8 +66,8 @@ class DemoRequest:
             raise ValueError(f"--expert must be one of {', '.join(EXPERTS)}, got {self.expert!r}")
         if not 0.0 <= self.contact_noise <= 0.02:
             raise ValueError(f"--contact-noise-mm must be between 0 and 20 mm, got {self.contact_noise * 1e3:g}")
-        if self.put_down not in ("memory", "feel"):
-            raise ValueError(f"--put-down must be memory or feel, got {self.put_down!r}")
+        if self.put_down not in PUT_DOWNS:
+            raise ValueError(f"--put-down must be one of {', '.join(PUT_DOWNS)}, got {self.put_down!r}")
         if self.put_down == "feel" and (self.expert != "ft" or self.task not in ("wipe", "wipe_general")):
             raise ValueError(f"--put-down feel needs --expert ft on wipe or wipe_general, got --expert "
                              f"{self.expert} on {self.task}")

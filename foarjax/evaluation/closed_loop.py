@@ -128,6 +128,19 @@ def episode_keys(seed: int, episodes: int) -> jnp.ndarray:
     return jax.random.split(jax.random.PRNGKey(seed), episodes)
 
 
+def evaluated_keys(eval_cfg: EvalConfig) -> jnp.ndarray:
+    """(num_batches * batch, 2): the episode keys ``evaluate`` runs, in order; the first ``episodes`` are
+    the evaluated ones, the rest pad the last batch."""
+    batch = min(eval_cfg.batch, eval_cfg.episodes)
+    return episode_keys(eval_cfg.seed, -(-eval_cfg.episodes // batch) * batch)
+
+
+def reset_and_render_keys(keys: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(B, 2) episode keys -> (reset keys, render keys), each (B, 2): what an episode's key is split into."""
+    split = jax.vmap(jax.random.split)(keys)
+    return split[:, 0], split[:, 1]
+
+
 def make_eval_task(trained, eval_cfg: EvalConfig):
     """The task the policy was trained on (its dataset's config overrides) with the chosen disturbance."""
     from foarjax import sim
@@ -271,8 +284,7 @@ def make_closed_loop(task, trained, eval_cfg: EvalConfig) -> ClosedLoop:
 
     def init(params, model_state, keys):
         batch = keys.shape[0]
-        split = jax.vmap(jax.random.split)(keys)
-        reset_keys, render_keys = split[:, 0], split[:, 1]
+        reset_keys, render_keys = reset_and_render_keys(keys)
         policy_key = jax.random.fold_in(keys[0], _POLICY_KEY_SALT)
         states = jax.vmap(task.reset)(reset_keys)
         ft = start_ft(task, states, history_len, tare=eval_cfg.tare_thresholds)
@@ -321,7 +333,7 @@ def evaluate(task, trained, eval_cfg: EvalConfig, *, progress: Optional[Callable
     run = make_closed_loop(task, trained, eval_cfg)
     batch = min(eval_cfg.batch, eval_cfg.episodes)
     num_batches = -(-eval_cfg.episodes // batch)
-    keys = episode_keys(eval_cfg.seed, num_batches * batch)
+    keys = evaluated_keys(eval_cfg)
     start = time.perf_counter()
     compiled = run.compile(keys[:batch])
     compile_s = time.perf_counter() - start
