@@ -22,6 +22,8 @@
 #     (bench:T:P, batch B, default 256) trains in S seconds, in thousands, 2 000 to 20 000; equal steps for all)
 # env: RESULTS, PACK, LIMIT (s, the job's budget, default 600), STEPS (default 6000), TL (train time limit, s,
 #   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes),
+#   EVAL_ARGS (more rollout flags, e.g. "--inference-every 4") with EVAL_TAG (a suffix of the evaluation's
+#   folder, e.g. -every4, so evaluations with other flags live side by side),
 #   TRAIN_ARGS (more train flags, e.g. "--train.batch_size=256 --policy.head_down_dims=(128,256)"),
 #   EXPERT (the demos' scripted expert, foarjax.demos --expert: true (default) or ft; with ft the demos go into
 #   data/T-state-ft and the runs into runs/T-P-state-ft, so both studies can live side by side; any other
@@ -52,9 +54,9 @@ for st in "$@"; do
       tail -12 "$R/train_$t-$p$rsfx.log"
       mkdir -p "$R/$t-$p$rsfx"; cp "$run/config.json" "$run/metrics.jsonl" "$run/loss.png" "$R/$t-$p$rsfx/" 2>/dev/null ;;
     eval)
-      mode=${x:-on}; eps=${y:-200}; ev=eval-$mode-$eps
+      mode=${x:-on}; eps=${y:-200}; ev=eval-$mode-$eps${EVAL_TAG:-}
       python3 -m foarjax.rollout --ckpt "$run" --episodes "$eps" --batch "${BATCH:-$eps}" --reactive "$mode" \
-        --seed "${EVAL_SEED:-0}" --videos 0 --out "$run/$ev" --quiet > "$R/${ev}_$t-$p$rsfx.log" 2>&1
+        --seed "${EVAL_SEED:-0}" --videos 0 --out "$run/$ev" --quiet ${EVAL_ARGS:-} > "$R/${ev}_$t-$p$rsfx.log" 2>&1
       log "eval rc=$?"; tail -24 "$R/${ev}_$t-$p$rsfx.log"
       mkdir -p "$R/$t-$p$rsfx/$ev"; cp "$run/$ev/metrics.json" "$R/$t-$p$rsfx/$ev/" 2>/dev/null
       if [ "$t" = wipe ]; then

@@ -47,6 +47,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--ensemble", default=None, choices=ENSEMBLE_CHOICES,
                         help="how overlapping chunks make one action: act (exponential weights, k 0.01, the "
                              "authors'), new (the newest chunk), old (the oldest), avg (plain mean); default act")
+    parser.add_argument("--ensemble-k", type=float, default=None, metavar="K",
+                        help="decay per step of age of the act weights exp(-K * age) (default 0.01, the authors': "
+                             "nearly a plain mean; larger K trusts the newer chunks more)")
     parser.add_argument("--noise", default="fresh", choices=("fresh", "episode"),
                         help="the diffusion head's starting noise: fresh at every inference (the authors') or one "
                              "draw per episode, reused (chunks keep to one mode of the demos; default fresh)")
@@ -89,7 +92,8 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     ckpt = args.ckpt if args.ckpt is not None else latest_run()
     trained = load_trained_policy(ckpt, expected_policy=args.policy)
     batch = args.batch or min(args.episodes, 2)
-    reactive = ev.reactive_config(args.reactive, inference_every=args.inference_every, ensemble=args.ensemble)
+    reactive = ev.reactive_config(args.reactive, inference_every=args.inference_every, ensemble=args.ensemble,
+                                  ensemble_k=args.ensemble_k)
     eval_cfg = ev.EvalConfig(episodes=args.episodes, batch=min(batch, args.episodes), max_steps=args.max_steps,
                              reactive=reactive, disturbance=args.disturbance,
                              seed=args.seed, video_episodes=min(args.videos, batch), inference_dtype=args.dtype,

@@ -247,6 +247,10 @@ def test_clear_errors(trained):
     assert reactive_config("off", inference_every=2, ensemble="avg") == ReactiveConfig(
         mode="no_reactive", inference_every=2, ensemble=EnsembleConfig(mode="avg"))
     assert reactive_config("on") == ReactiveConfig()  # no overrides: the authors' constants
+    assert reactive_config("on", ensemble="act", ensemble_k=0.3) == ReactiveConfig(ensemble=EnsembleConfig(k=0.3))
+    assert reactive_config("on", ensemble="avg", ensemble_k=0.3).ensemble == EnsembleConfig(mode="avg", k=0.3)
+    with pytest.raises(ValueError, match="EnsembleConfig.k must be a finite number"):
+        reactive_config("on", ensemble_k=float("nan"))
     with pytest.raises(ValueError, match="EvalConfig.noise: unknown 'sometimes'"):
         EvalConfig(noise="sometimes")
     with pytest.raises(ValueError, match="disturbance"):

@@ -76,6 +76,14 @@ def test_cli_rejects_other_policy_and_unknown_task(run_dir, tmp_path, capsys):
     assert "unknown task 'stir'" in capsys.readouterr().err
 
 
+def test_cli_rejects_an_ensemble_decay_that_overflows(run_dir, tmp_path, capsys):
+    for k in ("nan", "-10"):
+        assert rollout.main(["--ckpt", run_dir, "--ensemble-k", k, "--out", str(tmp_path / "x"), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: EnsembleConfig.k must be a finite number >=") and err.count("\n") == 1
+    assert not (tmp_path / "x").exists()
+
+
 def test_cli_default_needs_a_latest_run(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert rollout.main(["--quiet"]) == 2
@@ -90,3 +98,4 @@ def test_cli_default_needs_a_latest_run(tmp_path, monkeypatch, capsys):
     assert rollout.parse_args(["--steps-per-call", "5"]).steps_per_call == 5
     defaults = rollout.parse_args([])
     assert defaults.inference_every is None and defaults.ensemble is None  # the authors' 8 and "act"
+    assert defaults.ensemble_k is None and rollout.parse_args(["--ensemble-k", "0.3"]).ensemble_k == 0.3

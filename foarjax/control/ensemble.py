@@ -16,6 +16,7 @@ same clock value replaces the first (the authors' deque would keep both; the con
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 import jax
@@ -46,6 +47,10 @@ class EnsembleConfig:
         if self.horizon < 1 or self.action_dim < 1:
             raise ValueError(f"EnsembleConfig: horizon and action_dim must be >= 1, got {self.horizon}, "
                              f"{self.action_dim}")
+        # exp(-k * age) for ages up to horizon - 1 must stay a float32 (a negative k weighs older chunks more)
+        if not (math.isfinite(self.k) and -self.k * (self.horizon - 1) <= 80.0):
+            raise ValueError(f"EnsembleConfig.k must be a finite number >= {-80.0 / max(self.horizon - 1, 1):.3g} "
+                             f"for horizon {self.horizon} (the authors' 0.01), got {self.k}")
 
 
 @jax.tree_util.register_dataclass

@@ -101,15 +101,17 @@ class EvalConfig:
 
 
 def reactive_config(switch: str, *, inference_every: Optional[int] = None, ensemble: Optional[str] = None,
-                    **overrides) -> ReactiveConfig:
-    """The ``ReactiveConfig`` of a CLI switch ("on", "off", "phi1", "detect"); ``inference_every`` and the
-    ensemble's ``mode`` ("act", "new", "old", "avg") replace the authors' defaults where given."""
+                    ensemble_k: Optional[float] = None, **overrides) -> ReactiveConfig:
+    """The ``ReactiveConfig`` of a CLI switch ("on", "off", "phi1", "detect"); ``inference_every``, the
+    ensemble's ``mode`` ("act", "new", "old", "avg") and its "act" decay ``ensemble_k`` replace the authors'
+    defaults where given."""
     if switch not in REACTIVE_SWITCHES:
         raise ValueError(f"unknown reactive switch {switch!r}; known: {list(REACTIVE_SWITCHES)}")
     if inference_every is not None:
         overrides["inference_every"] = inference_every
-    if ensemble is not None:
-        overrides["ensemble"] = dataclasses.replace(overrides.get("ensemble", EnsembleConfig()), mode=ensemble)
+    for field, value in (("mode", ensemble), ("k", ensemble_k)):
+        if value is not None:
+            overrides["ensemble"] = dataclasses.replace(overrides.get("ensemble", EnsembleConfig()), **{field: value})
     return ReactiveConfig(mode=REACTIVE_SWITCHES[switch], **overrides)
 
 

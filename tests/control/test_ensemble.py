@@ -128,3 +128,7 @@ def test_bad_inputs_raise():
         add_chunk(buf, jnp.full((2, 3, 2), jnp.nan))
     with pytest.raises(ValueError, match="unknown mode"):
         EnsembleConfig(mode="hato")
+    for k in (float("nan"), float("inf"), -5.0):  # -5 * 19 ages: exp(95) is no float32
+        with pytest.raises(ValueError, match="EnsembleConfig.k must be a finite number >= -4.21"):
+            EnsembleConfig(k=k)
+    assert EnsembleConfig(k=-4.0).k == -4.0  # older chunks weigh more, still finite
