@@ -404,7 +404,7 @@ def test_export_holds_the_inference_weights_and_loads_like_the_run(runs, tmp_pat
 
     _, full, *_ = runs
     assert export.main(["--ckpt", full["run_dir"], "--out", str(tmp_path / "plain")]) == 0
-    assert f"exported step {STEPS} (params weights)" in capsys.readouterr().out
+    assert f"exported step {STEPS} (params weights, float32)" in capsys.readouterr().out
     source, out = (artifacts.load_trained_policy(p) for p in (full["run_dir"], str(tmp_path / "plain")))
     assert (out.step, out.weights, out.task, out.task_overrides) == (STEPS, "params", source.task,
                                                                      source.task_overrides)
@@ -414,6 +414,22 @@ def test_export_holds_the_inference_weights_and_loads_like_the_run(runs, tmp_pat
     assert out.config["export"] == {"source": source.checkpoint, "step": STEPS, "weights": "params"}
     sizes = export.export_policy(full["run_dir"], str(tmp_path / "again"))
     assert sizes["bytes"] < 0.5 * sizes["source_bytes"]  # one copy of the weights instead of three
+
+    # float16 storage: the weights come back as float32 holding numpy's float16 rounding of the source's,
+    # the BatchNorm statistics unchanged, in about half the bytes
+    assert export.main(["--ckpt", full["run_dir"], "--out", str(tmp_path / "half"), "--weights-dtype", "float16"]) == 0
+    assert "(params weights, float16)" in capsys.readouterr().out
+    half = artifacts.load_trained_policy(str(tmp_path / "half"))
+    rounded = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32).astype(np.float16).astype(np.float32),
+                                     source.params)
+    _assert_trees_equal((rounded, source.model_state), (half.params, half.model_state))
+    assert {str(a.dtype) for a in jax.tree_util.tree_leaves(half.params)} == {"float32"}
+    assert half.config["export"]["weights_dtype"] == "float16" and half.policy_cfg == source.policy_cfg
+    half_bytes = export.export_policy(full["run_dir"], str(tmp_path / "half2"), weights_dtype="float16")["bytes"]
+    assert half_bytes < 0.65 * sizes["bytes"], (half_bytes, sizes["bytes"])  # the tiny policy's metadata and
+    # float32 BatchNorm statistics are a larger share than a real policy's (state preset: see docs/results.md)
+    with pytest.raises(ValueError, match="unknown weights dtype 'int8'"):
+        export.export_policy(full["run_dir"], str(tmp_path / "int8"), weights_dtype="int8")
 
     # A run that kept an EMA exports the EMA (here: the final checkpoint rewritten with a stand-in EMA).
     ckpt = load_checkpoint(artifacts.run_paths(full["run_dir"]).checkpoints)

@@ -311,6 +311,7 @@ def load_trained_policy(path: str, *, expected_policy: str | None = None) -> Tra
     policy's own init for the saved config.
     """
     import jax
+    import jax.numpy as jnp
 
     from foarjax import policy as policy_lib
     from foarjax import sim
@@ -343,15 +344,23 @@ def load_trained_policy(path: str, *, expected_policy: str | None = None) -> Tra
     norm_stats = check_norm_stats(config["norm_stats"])
 
     params_like, state_like = jax.eval_shape(lambda key: policy.init(key, policy_cfg), jax.random.PRNGKey(0))
+    export = config.get("export") or {}
+    stored = export.get("weights_dtype", "float32")  # an export may store its weights as float16
+    if stored not in ("float32", "float16"):
+        raise ValueError(f"checkpoint {ckpt_dir}: unknown export weights_dtype {stored!r}; known: float32, float16")
+    stored_like = jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct(a.shape, stored) if jnp.issubdtype(a.dtype, jnp.floating) else a, params_like)
     try:
         check_weights_match_config(ckpt_dir, policy_cfg, params_like)
-        ckpt = load_checkpoint(ckpt_dir, like={"params": params_like, "state": state_like})
+        ckpt = load_checkpoint(ckpt_dir, like={"params": stored_like, "state": state_like})
     except CheckpointError as err:
         raise ValueError(f"cannot load the trained policy from {ckpt_dir}: {err}") from None
     extra = ckpt.extra if isinstance(ckpt.extra, dict) else {}
     weights = "params" if extra.get("ema_params") is None else "ema"
     params = ckpt.params if weights == "params" else extra["ema_params"]
-    weights = (config.get("export") or {}).get("weights", weights)  # an export names its source's copy
+    if stored != "float32":  # computed in float32 as trained, on the rounded weights
+        params = jax.tree_util.tree_map(lambda a, like: a.astype(like.dtype), params, params_like)
+    weights = export.get("weights", weights)  # an export names its source's copy
     return TrainedPolicy(policy=policy, policy_cfg=policy_cfg, params=params, model_state=ckpt.state,
                          norm_stats=norm_stats, pipeline_cfg=pipeline_cfg, task=task,
                          task_overrides=task_overrides(task, config["task"].get("config")), step=ckpt.step,
