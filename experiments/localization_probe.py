@@ -24,13 +24,14 @@ import argparse
 import functools
 import os
 import time
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from foarjax import policy as policy_lib
-from foarjax.common.atomic_io import save_figure_atomic, write_json_atomic
+from foarjax.common.atomic_io import new_figure, save_figure_atomic, write_json_atomic
 from foarjax.training.step import TrainConfig, init_train_state, make_train_step
 
 TABLE_CENTRE = np.array([0.0, 0.12, 0.78])  # m, camera frame
@@ -54,6 +55,15 @@ def _box_surface(key, n, centre_uv, half, height, lift):
     uv = centre_uv + jnp.stack([u, v], -1)
     return (jnp.asarray(TABLE_CENTRE) + uv[:, :1] * jnp.asarray(TABLE_U) + uv[:, 1:] * jnp.asarray(TABLE_V)
             + h[:, None] * jnp.asarray(TABLE_N))
+
+
+def target_chunk(target: jnp.ndarray, centre, horizon: int) -> jnp.ndarray:
+    """(B, horizon, 10) float32 normalized action chunk that goes to ``target`` (B, 3) m and stays: xyz
+    (target - centre) / ``METRES_PER_UNIT`` at every step, identity rotation, half-open width (0)."""
+    xyz_norm = (target - jnp.asarray(centre, jnp.float32)) / METRES_PER_UNIT
+    rest = jnp.broadcast_to(jnp.asarray([1.0, 0, 0, 0, 1.0, 0, 0.0]), (target.shape[0], 7))
+    step = jnp.concatenate([xyz_norm, rest], -1)
+    return jnp.broadcast_to(step[:, None], (target.shape[0], horizon, 10)).astype(jnp.float32)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3))
@@ -81,11 +91,123 @@ def scenes(key, batch: int, num_points: int, horizon: int):
         return xyz, rgb, mask, target
 
     xyz, rgb, mask, target = jax.vmap(one)(jax.random.split(key, batch))
-    xyz_norm = (target - jnp.asarray(TABLE_CENTRE)) / METRES_PER_UNIT
-    step = jnp.concatenate([xyz_norm, jnp.broadcast_to(jnp.asarray([1.0, 0, 0, 0, 1.0, 0, 0.0]), (batch, 7))], -1)
-    actions = jnp.broadcast_to(step[:, None], (batch, horizon, 10))
     obs = {"cloud_xyz": xyz.astype(jnp.float32), "cloud_rgb": rgb.astype(jnp.float32), "cloud_mask": mask}
-    return obs, actions.astype(jnp.float32), target
+    return obs, target_chunk(target, TABLE_CENTRE, horizon), target
+
+
+class SceneSource(NamedTuple):
+    """What the train/eval loop needs from a scene generator (synthetic here, rendered in
+    experiments/cloud_resolution.py). Camera frame, m; clouds as the policy's obs dict.
+
+    draw(key) -> (obs, actions (B, T_a, 10)): one training batch, jittable; train_obs / train_actions /
+    train_target (S, 3): training scenes scored as they train; held_obs / held_target (E, 3): held-out
+    scenes; centre (3,): the point the actions are normalized around (``target_chunk``); normal (3,): the
+    table's unit normal, the direction the sideways error leaves out."""
+
+    draw: Callable
+    train_obs: dict
+    train_actions: jnp.ndarray
+    train_target: jnp.ndarray
+    held_obs: dict
+    held_target: jnp.ndarray
+    centre: np.ndarray
+    normal: np.ndarray
+
+
+def mean_guess_mm(target) -> np.ndarray:
+    """(E,) mm: the miss of ignoring the cloud, i.e. predicting the mean of the targets (E, 3) m."""
+    target = np.asarray(target)
+    return np.linalg.norm(target - target.mean(0), axis=-1) * 1000
+
+
+def train_and_evaluate(pol, cfg, train_cfg: TrainConfig, source: SceneSource, *, eval_every: int,
+                       k_init, k_train, log: Callable = print) -> list[dict]:
+    """Train ``pol`` on ``source.draw`` for ``train_cfg.total_steps`` steps; every ``eval_every`` steps score
+    the EMA params' DDIM first action on the held-out and the training scenes. -> one row per evaluation
+    (step, samples, loss, held-out and training first-action errors in mm, BatchNorm check, seconds per
+    step); each row is also logged as a table line."""
+    state = jax.jit(lambda: init_train_state(pol, cfg, train_cfg, k_init))()
+    step = make_train_step(pol, cfg, train_cfg)
+    centre, normal = jnp.asarray(source.centre, jnp.float32), jnp.asarray(source.normal, jnp.float32)
+
+    @jax.jit
+    def train_chunk(state, k):
+        def body(state, k):
+            obs, actions = source.draw(k)
+            batch = {**obs, "action": actions, "contact": jnp.zeros((actions.shape[0],), jnp.float32)}
+            state, metrics = step(state, batch)
+            return state, metrics["loss"]
+        return jax.lax.scan(body, state, jax.random.split(k, eval_every))
+
+    sample = pol.sample_fn(cfg)
+
+    @jax.jit
+    def first_action_error_mm(params, model_state, obs, target, k):
+        _, chunk = sample(params, model_state, obs, k)
+        err = chunk[:, 0, :3] * METRES_PER_UNIT + centre - target
+        sideways = err - jnp.sum(err * normal, -1, keepdims=True) * normal
+        return 1000 * jnp.linalg.norm(err, axis=-1), 1000 * jnp.linalg.norm(sideways, axis=-1)
+
+    @functools.partial(jax.jit, static_argnames="train")
+    def denoising_loss(params, model_state, obs, actions, k, train):
+        batch = {**obs, "action": actions, "contact": jnp.zeros((actions.shape[0],), jnp.float32)}
+        return pol.loss(params, model_state, cfg, batch, k, train=train)[0]
+
+    log(f"{'step':>6} {'samples':>8} {'loss':>8} {'held-out mm':>12} {'sideways':>9} {'<=15 mm':>8} "
+        f"{'train mm':>9} {'loss bn-batch':>13} {'bn-running':>10} {'s/step':>7}")
+    rows, done = [], 0
+    while done < train_cfg.total_steps:
+        t0 = time.perf_counter()
+        state, losses = train_chunk(state, jax.random.fold_in(k_train, done))
+        losses = np.asarray(losses)
+        dt = (time.perf_counter() - t0) / eval_every
+        done += eval_every
+        params = state.ema_params
+        held, held_side = (np.asarray(a) for a in first_action_error_mm(
+            params, state.model_state, source.held_obs, source.held_target, jax.random.PRNGKey(7)))
+        train, _ = (np.asarray(a) for a in first_action_error_mm(
+            params, state.model_state, source.train_obs, source.train_target, jax.random.PRNGKey(8)))
+        # BatchNorm check: the loss of the same noise draws with batch statistics and with running ones
+        loss_args = (params, state.model_state, source.train_obs, source.train_actions, jax.random.PRNGKey(9))
+        loss_batch_stats = float(denoising_loss(*loss_args, train=True))
+        loss_running_stats = float(denoising_loss(*loss_args, train=False))
+        row = {"step": done, "samples": done * train_cfg.batch_size, "loss": float(losses[-50:].mean()),
+               "train_scene_loss_batch_stats": loss_batch_stats,
+               "train_scene_loss_running_stats": loss_running_stats,
+               "held_out_mm_median": float(np.median(held)),
+               "held_out_sideways_mm_median": float(np.median(held_side)),
+               "held_out_within_15mm": float(np.mean(held_side <= 15.0)),
+               "train_mm_median": float(np.median(train)), "seconds_per_step": dt}
+        rows.append(row)
+        log(f"{done:>6} {row['samples']:>8} {row['loss']:>8.4f} {row['held_out_mm_median']:>12.1f} "
+            f"{row['held_out_sideways_mm_median']:>9.1f} {row['held_out_within_15mm']:>8.2f} "
+            f"{row['train_mm_median']:>9.1f} {loss_batch_stats:>13.4f} {loss_running_stats:>10.4f} {dt:>7.3f}")
+    return rows
+
+
+def synthetic_source(args, horizon: int, k_eval, k_pool) -> SceneSource:
+    """The synthetic scenes as a ``SceneSource``: ``args.scenes`` fixed training scenes (0: fresh draws)."""
+    pool = scenes(k_pool, max(args.scenes, 1), args.points, horizon)
+
+    def draw(k):
+        if args.scenes == 0:
+            obs, actions, _ = scenes(k, args.batch, args.points, horizon)
+            return obs, actions
+        idx = jax.random.randint(k, (args.batch,), 0, args.scenes)
+        return jax.tree_util.tree_map(lambda a: a[idx], pool[0]), pool[1][idx]
+
+    held_obs, _, held_target = scenes(k_eval, args.eval_scenes, args.points, horizon)
+    n_train_eval = min(args.eval_scenes, max(args.scenes, 1))
+    return SceneSource(draw=draw, train_obs=jax.tree_util.tree_map(lambda a: a[:n_train_eval], pool[0]),
+                       train_actions=pool[1][:n_train_eval], train_target=pool[2][:n_train_eval],
+                       held_obs=held_obs, held_target=held_target, centre=TABLE_CENTRE,
+                       normal=TABLE_N / np.linalg.norm(TABLE_N))
+
+
+def probe_train_config(args) -> TrainConfig:
+    """The probe's optimizer: AdamW at ``args.lr``, warm-up a tenth of the run (at most 500), EMA on."""
+    return TrainConfig(lr=args.lr, warmup_steps=min(500, args.steps // 10), total_steps=args.steps,
+                       batch_size=args.batch, ema=True)
 
 
 def main(argv=None) -> dict:
@@ -107,91 +229,21 @@ def main(argv=None) -> dict:
 
     pol = policy_lib.get(args.policy)
     cfg = policy_lib.policy_preset(args.preset, args.policy)
-    train_cfg = TrainConfig(lr=args.lr, warmup_steps=min(500, args.steps // 10), total_steps=args.steps,
-                            batch_size=args.batch, ema=True)
-    horizon = cfg.action_horizon
     key = jax.random.PRNGKey(args.seed)
     k_init, k_train, k_eval, k_pool = jax.random.split(key, 4)
-    state = jax.jit(lambda: init_train_state(pol, cfg, train_cfg, k_init))()
-    step = make_train_step(pol, cfg, train_cfg)
-
-    pool = scenes(k_pool, max(args.scenes, 1), args.points, horizon)
-
-    def draw(k):
-        if args.scenes == 0:
-            obs, actions, _ = scenes(k, args.batch, args.points, horizon)
-        else:
-            idx = jax.random.randint(k, (args.batch,), 0, args.scenes)
-            obs = jax.tree_util.tree_map(lambda a: a[idx], pool[0])
-            actions = pool[1][idx]
-        return {**obs, "action": actions, "contact": jnp.zeros((args.batch,), jnp.float32)}
-
-    @jax.jit
-    def train_chunk(state, k):
-        def body(state, k):
-            state, metrics = step(state, draw(k))
-            return state, metrics["loss"]
-        return jax.lax.scan(body, state, jax.random.split(k, args.eval_every))
-
-    sample = pol.sample_fn(cfg)
-
-    @jax.jit
-    def first_action_error_mm(params, model_state, obs, target, k):
-        _, chunk = sample(params, model_state, obs, k)
-        xyz = chunk[:, 0, :3] * METRES_PER_UNIT + jnp.asarray(TABLE_CENTRE)
-        err = xyz - target
-        sideways = err - jnp.sum(err * jnp.asarray(TABLE_N), -1, keepdims=True) * jnp.asarray(TABLE_N)
-        return 1000 * jnp.linalg.norm(err, axis=-1), 1000 * jnp.linalg.norm(sideways, axis=-1)
-
-    @functools.partial(jax.jit, static_argnames="train")
-    def denoising_loss(params, model_state, obs, actions, k, train):
-        batch = {**obs, "action": actions, "contact": jnp.zeros((actions.shape[0],), jnp.float32)}
-        return pol.loss(params, model_state, cfg, batch, k, train=train)[0]
-
-    held_obs, _, held_target = scenes(k_eval, args.eval_scenes, args.points, horizon)
-    n_train_eval = min(args.eval_scenes, max(args.scenes, 1))
-    train_obs = jax.tree_util.tree_map(lambda a: a[:n_train_eval], pool[0])
-    train_actions, train_target = pool[1][:n_train_eval], pool[2][:n_train_eval]
-    mean_guess = np.linalg.norm(np.asarray(held_target) - np.asarray(held_target).mean(0), axis=-1) * 1000
+    source = synthetic_source(args, cfg.action_horizon, k_eval, k_pool)
+    mean_guess = mean_guess_mm(source.held_target)
     print(f"{args.policy} {args.preset}: batch {args.batch}, {args.points} points, "
           f"{args.scenes or 'fresh'} training scenes; ignoring the cloud misses by "
           f"{np.median(mean_guess):.1f} mm (median)")
-    print(f"{'step':>6} {'loss':>8} {'held-out mm':>12} {'sideways':>9} {'<=15 mm':>8} {'train mm':>9} {'loss bn-batch':>13} {'bn-running':>10} {'s/step':>7}")
-    rows = []
-    done = 0
-    while done < args.steps:
-        t0 = time.perf_counter()
-        state, losses = train_chunk(state, jax.random.fold_in(k_train, done))
-        losses = np.asarray(losses)
-        dt = (time.perf_counter() - t0) / args.eval_every
-        done += args.eval_every
-        params = state.ema_params
-        held, held_side = (np.asarray(a) for a in first_action_error_mm(params, state.model_state, held_obs,
-                                                                        held_target, jax.random.PRNGKey(7)))
-        train, _ = (np.asarray(a) for a in first_action_error_mm(params, state.model_state, train_obs,
-                                                                 train_target, jax.random.PRNGKey(8)))
-        # BatchNorm check: the loss of the same noise draws with batch statistics and with running ones
-        loss_args = (params, state.model_state, train_obs, train_actions, jax.random.PRNGKey(9))
-        loss_batch_stats = float(denoising_loss(*loss_args, train=True))
-        loss_running_stats = float(denoising_loss(*loss_args, train=False))
-        row = {"step": done, "loss": float(losses[-50:].mean()),
-               "train_scene_loss_batch_stats": loss_batch_stats, "train_scene_loss_running_stats": loss_running_stats, "held_out_mm_median": float(np.median(held)),
-               "held_out_sideways_mm_median": float(np.median(held_side)),
-               "held_out_within_15mm": float(np.mean(held_side <= 15.0)),
-               "train_mm_median": float(np.median(train)), "seconds_per_step": dt}
-        rows.append(row)
-        print(f"{done:>6} {row['loss']:>8.4f} {row['held_out_mm_median']:>12.1f} "
-              f"{row['held_out_sideways_mm_median']:>9.1f} {row['held_out_within_15mm']:>8.2f} "
-              f"{row['train_mm_median']:>9.1f} {loss_batch_stats:>13.4f} {loss_running_stats:>10.4f} {dt:>7.3f}", flush=True)
+    rows = train_and_evaluate(pol, cfg, probe_train_config(args), source, eval_every=args.eval_every,
+                              k_init=k_init, k_train=k_train, log=functools.partial(print, flush=True))
 
     result = {"config": {**vars(args), "device": str(jax.devices()[0].device_kind)},
               "mean_guess_mm_median": float(np.median(mean_guess)), "rows": rows}
     os.makedirs(args.out, exist_ok=True)
     write_json_atomic(os.path.join(args.out, "probe.json"), result)
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = new_figure(figsize=(6, 3.5))
     steps = [r["step"] for r in rows]
     ax.plot(steps, [r["held_out_sideways_mm_median"] for r in rows], "o-", label="held-out, sideways")
     ax.plot(steps, [r["train_mm_median"] for r in rows], "s-", label="training scenes")

@@ -1,10 +1,12 @@
 """The localization probe's synthetic scenes: the target is the handle, and the cloud shows it there."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,3 +45,14 @@ def test_target_sits_on_the_handle_and_actions_encode_it():
     # placements differ between scenes and stay inside the stated range
     along = (target - probe.TABLE_CENTRE) @ np.stack([probe.TABLE_U, probe.TABLE_V / np.linalg.norm(probe.TABLE_V)]).T
     assert np.all(np.abs(along) <= probe.PLACE_HALF + 1e-6) and np.unique(along[:, 0]).size == 6
+
+
+@pytest.mark.slow
+def test_the_synthetic_probe_runs_through_the_shared_loop(tmp_path):
+    result = _probe().main(["--preset", "tiny", "--steps", "2", "--eval-every", "2", "--batch", "2", "--scenes", "3",
+                            "--eval-scenes", "3", "--points", "128", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "probe.json").read_text())
+    assert (tmp_path / "probe.png").stat().st_size > 0
+    (row,) = saved["rows"]
+    assert row["step"] == 2 and row["samples"] == 4 and np.isfinite(row["held_out_sideways_mm_median"])
+    assert saved["rows"] == result["rows"] and saved["mean_guess_mm_median"] > 0
