@@ -65,6 +65,11 @@ def test_demos_with_a_contact_noise_out_of_range_is_one_line(tmp_path, capsys):
     err = [line for line in capsys.readouterr().err.strip().splitlines() if "error" in line]
     assert len(err) == 1 and "--contact-noise-mm must be between 0 and 20 mm" in err[0]
     assert not out.exists()
+    with pytest.raises(SystemExit):
+        demos.main(["--task", "wipe", "--num", "1", "--out", str(out), "--contact-noise-xy-mm", "-1", "--quiet"])
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if "error" in line]
+    assert len(err) == 1 and "--contact-noise-xy-mm must be between 0 and 20 mm" in err[0]
+    assert not out.exists()
 
 
 def test_demos_put_down_by_feel_without_the_ft_expert_is_one_line(tmp_path, capsys):

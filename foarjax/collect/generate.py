@@ -32,7 +32,8 @@ class DemoRequest:
     from what a force-aware policy can observe too, except on wipe the put-down height unless
     ``put_down="feel"``; docs/decisions/data.md). ``contact_noise`` (m): std of a
     perturbation of the executed target's height during contact work, the recorded actions staying the
-    expert's (``foarjax.sim.rollout``; 0 = none). ``put_down`` ("memory" | "feel", wipe tasks with
+    expert's (``foarjax.sim.rollout``; 0 = none); ``contact_noise_xy`` (m) the same sideways, in world x and y.
+    ``put_down`` ("memory" | "feel", wipe tasks with
     ``expert="ft"`` only): the F/T expert puts the eraser down at the height corrected by the grasp error it
     measured on the board, or lowers it until the F/T feels the table (``ExpertConfig.put_down``)."""
     task: str = "wipe"
@@ -48,6 +49,7 @@ class DemoRequest:
     steps_per_call: Optional[int] = None
     expert: str = "true"
     contact_noise: float = 0.0
+    contact_noise_xy: float = 0.0
     put_down: str = "memory"
     progress: bool = True
 
@@ -64,8 +66,9 @@ class DemoRequest:
         disturbance_name(self.disturbance)  # ValueError naming the choices
         if self.expert not in EXPERTS:
             raise ValueError(f"--expert must be one of {', '.join(EXPERTS)}, got {self.expert!r}")
-        if not 0.0 <= self.contact_noise <= 0.02:
-            raise ValueError(f"--contact-noise-mm must be between 0 and 20 mm, got {self.contact_noise * 1e3:g}")
+        for flag, value in (("--contact-noise-mm", self.contact_noise), ("--contact-noise-xy-mm", self.contact_noise_xy)):
+            if not 0.0 <= value <= 0.02:
+                raise ValueError(f"{flag} must be between 0 and 20 mm, got {value * 1e3:g}")
         if self.put_down not in PUT_DOWNS:
             raise ValueError(f"--put-down must be one of {', '.join(PUT_DOWNS)}, got {self.put_down!r}")
         if self.put_down == "feel" and (self.expert != "ft" or self.task not in ("wipe", "wipe_general")):
@@ -173,6 +176,8 @@ def generate_demos(request: DemoRequest) -> dict:
     }
     if request.contact_noise > 0:  # datasets without it stay what they were
         generator_config["contact_noise"] = request.contact_noise
+    if request.contact_noise_xy > 0:
+        generator_config["contact_noise_xy"] = request.contact_noise_xy
     if request.put_down != "memory":
         generator_config["put_down"] = request.put_down
     with DatasetWriter(request.out, task=request.task, generator_config=generator_config,
@@ -183,7 +188,8 @@ def generate_demos(request: DemoRequest) -> dict:
         if request.put_down != "memory":
             overrides["put_down"] = request.put_down
         rollout = make_collector(task, render=request.render, expert_overrides=overrides, steps=steps,
-                                 steps_per_call=request.steps_per_call, contact_noise=request.contact_noise)
+                                 steps_per_call=request.steps_per_call, contact_noise=request.contact_noise,
+                                 contact_noise_xy=request.contact_noise_xy)
         setup_s = time.perf_counter() - start
         run = stream_batches(rollout, episode_seeds(request.seed, request.num), request.batch, writer,
                              progress=request.progress, desc=f"{request.task} demos")

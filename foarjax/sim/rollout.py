@@ -14,6 +14,8 @@ standard deviation and ``CONTACT_NOISE_TAU_S`` time constant along world z, whil
 expert's own action. The pressing force then wanders away from what the expert holds, and an expert that
 regulates it with the F/T (``--expert ft``) shows its correction in the recorded actions: states a clean
 expert never visits, labelled with what it does there (noise injection as in DART, Laskey et al. 2017).
+``contact_noise_xy`` (m) does the same sideways: world x and y get independent processes of that std, so
+the recorded actions show the expert bringing the pad back onto its path (the rows of wipe's zigzag).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from foarjax.sim.scene import CONTROL_DT, FT_PER_CONTROL
 TCP_QUAT_IN_GRIPPER = jnp.array([0.0, 1.0, 0.0, 0.0])  # robot.TCP_IN_GRIPPER as a quaternion
 CONTACT_NOISE_TAU_S = 0.5
 _CONTACT_NOISE_SALT = 0xC0DE
+_CONTACT_NOISE_XY_SALT = 0xC0DF
 
 
 def contact_noise_step(delta, key, std: float, dt: float = CONTROL_DT, tau: float = CONTACT_NOISE_TAU_S):
@@ -54,13 +57,16 @@ def _expert_config(expert, task_name: str, overrides: dict | None):
 
 
 def make_collector(task, *, render: bool = True, expert_overrides: dict | None = None, steps: int | None = None,
-                   steps_per_call: int | None = None, contact_noise: float = 0.0) -> ChunkedLoop:
+                   steps_per_call: int | None = None, contact_noise: float = 0.0,
+                   contact_noise_xy: float = 0.0) -> ChunkedLoop:
     """The batched expert rollout ``keys (E, 2) -> episodes`` as a ``ChunkedLoop`` (call it; keep it to reuse
     its compilation; ``.compile(keys)`` compiles ahead). steps: T_max (default the task's
     ``episode_steps``); steps_per_call: control steps per jitted call (None: the whole episode in one);
-    contact_noise: std (m) of the executed height perturbation during contact work (module docstring)."""
-    if not contact_noise >= 0.0:
-        raise ValueError(f"contact_noise must be >= 0 (m), got {contact_noise}")
+    contact_noise: std (m) of the executed height perturbation during contact work, contact_noise_xy of the
+    sideways one in world x and y (module docstring)."""
+    for name, value in (("contact_noise", contact_noise), ("contact_noise_xy", contact_noise_xy)):
+        if not value >= 0.0:
+            raise ValueError(f"{name} must be >= 0 (m), got {value}")
     expert = get_expert(task.name)
     expert_cfg = _expert_config(expert, task.name, expert_overrides)
     num_steps = int(steps or task.cfg.episode_steps)
@@ -69,16 +75,21 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
     def init_one(key):
         reset_key, expert_key, render_key = jax.random.split(key, 3)
         state = task.reset(reset_key)
-        return (state, expert.init_expert(expert_key, task, state, expert_cfg), jnp.zeros(())), render_key
+        es = expert.init_expert(expert_key, task, state, expert_cfg)
+        return (state, es, jnp.zeros(()), jnp.zeros(2)), render_key
 
     def step_one(carry, t, render_key):
-        state, es, delta = carry
+        state, es, delta, delta_xy = carry
         action, es, phase = expert.expert_action(task, es, state, expert_cfg)
         executed = action
         if contact_noise > 0.0:
             noise_key = jax.random.fold_in(jax.random.fold_in(render_key, _CONTACT_NOISE_SALT), t)
             delta = jnp.where(phase == 1, contact_noise_step(delta, noise_key, contact_noise), 0.0)
-            executed = action.at[2].add(delta)
+            executed = executed.at[2].add(delta)
+        if contact_noise_xy > 0.0:
+            noise_key = jax.random.fold_in(jax.random.fold_in(render_key, _CONTACT_NOISE_XY_SALT), t)
+            delta_xy = jnp.where(phase == 1, contact_noise_step(delta_xy, noise_key, contact_noise_xy), 0.0)
+            executed = executed.at[:2].add(delta_xy)
         pos, rot = state.data.site_xpos[task.robot.tcp_site], state.data.xquat[task.robot.gripper_body]
         obs = {"ee_pos": pos, "ee_quat": quat_mul(rot, TCP_QUAT_IN_GRIPPER),
                "gripper_width": state.data.qpos[task.robot.qpos_adr[6]] + state.data.qpos[task.robot.qpos_adr[7]],
@@ -90,10 +101,10 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
         state = task.step(state, executed)
         out = dict(obs, action=world_target_to_camera(action, cam_to_world), phase=phase,
                    progress=state.metrics["progress"], ft=task.ft_reading(state), ft_sensor_quat=state.ft_quat)
-        return (state, es, delta), out
+        return (state, es, delta, delta_xy), out
 
     def finish_one(carry, traj):
-        state, es, _ = carry
+        state, es = carry[:2]
         done = traj["phase"] == 3
         length = jnp.where(jnp.any(done), jnp.argmax(done) + 1, num_steps).astype(jnp.int32)
         ft_time = ((jnp.arange(num_steps * FT_PER_CONTROL) + 1) * (CONTROL_DT / FT_PER_CONTROL)).astype(jnp.float32)

@@ -1,6 +1,7 @@
-"""The executed-height perturbation of contact work (``make_collector(contact_noise=...)``): the
-Ornstein–Uhlenbeck step against its closed-form statistics, and on wipe episodes that only contact work is
-perturbed, only what is executed (the TCP follows the perturbed target) and never what is recorded before it."""
+"""The executed-target perturbations of contact work (``make_collector(contact_noise=..., contact_noise_xy=...)``):
+the Ornstein–Uhlenbeck step against its closed-form statistics, and on wipe episodes that only contact work is
+perturbed, only what is executed (the TCP follows the perturbed target) and never what is recorded before it,
+vertically or sideways."""
 
 import jax
 import jax.numpy as jnp
@@ -40,12 +41,14 @@ def pair():
     clean = collect_expert_episodes(task, keys, collector=make_collector(task, render=False, steps=STEPS))
     noisy = collect_expert_episodes(task, keys, collector=make_collector(task, render=False, steps=STEPS,
                                                                          contact_noise=0.004))
-    return clean, noisy
+    sideways = collect_expert_episodes(task, keys, collector=make_collector(task, render=False, steps=STEPS,
+                                                                            contact_noise_xy=0.004))
+    return clean, noisy, sideways
 
 
-@pytest.mark.slow  # two compilations of the wipe collector (~2 min on a 2-core CPU)
+@pytest.mark.slow  # three compilations of the wipe collector (~3 min on a 2-core CPU)
 def test_only_contact_work_is_perturbed(pair):
-    clean, noisy = pair
+    clean, noisy, sideways = pair
     for e in range(2):
         phase = clean["phase"][e]
         assert (phase == 1).any(), "the episode should reach contact work within STEPS"
@@ -59,6 +62,17 @@ def test_only_contact_work_is_perturbed(pair):
         # ... and sideways it follows the same path (the perturbation is vertical)
         xy_gap = np.abs(noisy["ee_pos"][e, first + 2:, :2] - clean["ee_pos"][e, first + 2:, :2])
         assert xy_gap.max() < 0.5 * z_gap.max() + 1e-4
+        # the sideways perturbation: the same up to contact work, then the TCP leaves the path in x and y
+        for name in ("action", "ee_pos", "state", "phase"):
+            np.testing.assert_array_equal(sideways[name][e, :first + 1], clean[name][e, :first + 1])
+        side_gap = np.abs(sideways["ee_pos"][e, first + 2:, :2] - clean["ee_pos"][e, first + 2:, :2])
+        assert side_gap[:, 0].max() > 5e-4 and side_gap[:, 1].max() > 5e-4
+        # what is recorded is the expert's own path, not the perturbed target: the default expert's wiping
+        # targets run along its path in time, so while both runs do contact work they are the clean run's
+        both = np.array((clean["phase"][e] == 1) & (sideways["phase"][e] == 1))
+        both[:first + 1] = False
+        assert both.sum() >= 5
+        np.testing.assert_allclose(sideways["action"][e, both], clean["action"][e, both], atol=1e-5)
 
 
 def test_bad_contact_noise_gets_one_line():
@@ -66,3 +80,7 @@ def test_bad_contact_noise_gets_one_line():
         make_collector(sim.make("wipe"), render=False, steps=2, contact_noise=-1.0)
     with pytest.raises(ValueError, match="between 0 and 20 mm"):
         DemoRequest(contact_noise=0.05).checked()
+    with pytest.raises(ValueError, match="contact_noise_xy must be >= 0"):
+        make_collector(sim.make("wipe"), render=False, steps=2, contact_noise_xy=-1.0)
+    with pytest.raises(ValueError, match="--contact-noise-xy-mm must be between 0 and 20 mm"):
+        DemoRequest(contact_noise_xy=0.05).checked()
