@@ -142,6 +142,8 @@ def main(argv=None) -> int:
     parser.add_argument("--inference-every", type=int, default=None)
     parser.add_argument("--ensemble", default=None, choices=("act", "new", "old", "avg"))
     parser.add_argument("--ensemble-k", type=float, default=None, help="the act weights' decay (default 0.01)")
+    parser.add_argument("--contact-ensemble-k", type=float, default=None, help="the contact buffer's own decay")
+    parser.add_argument("--epsilon-mm", type=float, default=None, help="Algorithm 1's shift (default 6 mm)")
     parser.add_argument("--contact-force", type=float, default=4.0, help="N, tared wrist force of a contact step")
     parser.add_argument("--out", default="anatomy.json")
     args = parser.parse_args(argv)
@@ -169,7 +171,9 @@ def main(argv=None) -> int:
     batch = args.batch or args.episodes
     cfg = EvalConfig(episodes=args.episodes, batch=batch, seed=args.seed, video_episodes=0,
                      reactive=reactive_config(args.reactive, inference_every=args.inference_every,
-                                              ensemble=args.ensemble, ensemble_k=args.ensemble_k))
+                                              ensemble=args.ensemble, ensemble_k=args.ensemble_k,
+                                              contact_k=args.contact_ensemble_k,
+                                              epsilon=None if args.epsilon_mm is None else args.epsilon_mm / 1e3))
     task = make_eval_task(trained, cfg)
     out = evaluate(task, trained, cfg)
     traj, metrics = out["trajectory"], out["metrics"]
@@ -202,7 +206,7 @@ def main(argv=None) -> int:
     rest = np.isfinite(last) & ~few
     result = {"meta": {"ckpt": args.ckpt, "step": trained.step, "episodes": args.episodes, "seed": args.seed,
                        "reactive": args.reactive, "inference_every": cfg.reactive.inference_every,
-                       "ensemble": cfg.reactive.ensemble.mode, "ensemble_k": cfg.reactive.ensemble.k, "contact_force_N": args.contact_force,
+                       "ensemble": cfg.reactive.ensemble.mode, "ensemble_k": cfg.reactive.ensemble.k, "contact_k": cfg.reactive.contact_k, "epsilon_m": cfg.reactive.epsilon, "contact_force_N": args.contact_force,
                        "rows": rows, "row_spacing_m": spacing},
               "aggregate": {k: float(np.mean(v)) for k, v in metrics.items()},
               "stops": stops, "policy": policy,

@@ -50,6 +50,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--ensemble-k", type=float, default=None, metavar="K",
                         help="decay per step of age of the act weights exp(-K * age) (default 0.01, the authors': "
                              "nearly a plain mean; larger K trusts the newer chunks more)")
+    parser.add_argument("--contact-ensemble-k", type=float, default=None, metavar="K",
+                        help="the contact buffer's own act decay (Algorithm 1 on: chunks sampled with φ >= 0.9), "
+                             "the free-motion buffer keeping --ensemble-k (default: the same K for both)")
+    parser.add_argument("--epsilon-mm", type=float, default=None, metavar="MM",
+                        help="Algorithm 1's shift ε of a chunk whose contact is too weak (default 6 mm, the "
+                             "authors'; 0: the contact buffer without the shift)")
     parser.add_argument("--noise", default="fresh", choices=("fresh", "episode"),
                         help="the diffusion head's starting noise: fresh at every inference (the authors') or one "
                              "draw per episode, reused (chunks keep to one mode of the demos; default fresh)")
@@ -93,7 +99,8 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     trained = load_trained_policy(ckpt, expected_policy=args.policy)
     batch = args.batch or min(args.episodes, 2)
     reactive = ev.reactive_config(args.reactive, inference_every=args.inference_every, ensemble=args.ensemble,
-                                  ensemble_k=args.ensemble_k)
+                                  ensemble_k=args.ensemble_k, contact_k=args.contact_ensemble_k,
+                                  epsilon=None if args.epsilon_mm is None else args.epsilon_mm / 1000.0)
     eval_cfg = ev.EvalConfig(episodes=args.episodes, batch=min(batch, args.episodes), max_steps=args.max_steps,
                              reactive=reactive, disturbance=args.disturbance,
                              seed=args.seed, video_episodes=min(args.videos, batch), inference_dtype=args.dtype,

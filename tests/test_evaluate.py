@@ -251,6 +251,7 @@ def test_clear_errors(trained):
     assert reactive_config("on", ensemble="avg", ensemble_k=0.3).ensemble == EnsembleConfig(mode="avg", k=0.3)
     with pytest.raises(ValueError, match="EnsembleConfig.k must be a finite number"):
         reactive_config("on", ensemble_k=float("nan"))
+    assert reactive_config("on", contact_k=1.0, epsilon=0.0) == ReactiveConfig(contact_k=1.0, epsilon=0.0)
     with pytest.raises(ValueError, match="EvalConfig.noise: unknown 'sometimes'"):
         EvalConfig(noise="sometimes")
     with pytest.raises(ValueError, match="disturbance"):

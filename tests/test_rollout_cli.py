@@ -77,10 +77,12 @@ def test_cli_rejects_other_policy_and_unknown_task(run_dir, tmp_path, capsys):
 
 
 def test_cli_rejects_an_ensemble_decay_that_overflows(run_dir, tmp_path, capsys):
-    for k in ("nan", "-10"):
-        assert rollout.main(["--ckpt", run_dir, "--ensemble-k", k, "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    for flag, k in (("--ensemble-k", "nan"), ("--ensemble-k", "-10"), ("--contact-ensemble-k", "-10")):
+        assert rollout.main(["--ckpt", run_dir, flag, k, "--out", str(tmp_path / "x"), "--quiet"]) == 2
         err = capsys.readouterr().err
         assert err.startswith("error: EnsembleConfig.k must be a finite number >=") and err.count("\n") == 1
+    assert rollout.main(["--ckpt", run_dir, "--epsilon-mm", "-1", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert capsys.readouterr().err == "error: ReactiveConfig.epsilon must be >= 0 (m), got -0.001\n"
     assert not (tmp_path / "x").exists()
 
 
@@ -99,3 +101,6 @@ def test_cli_default_needs_a_latest_run(tmp_path, monkeypatch, capsys):
     defaults = rollout.parse_args([])
     assert defaults.inference_every is None and defaults.ensemble is None  # the authors' 8 and "act"
     assert defaults.ensemble_k is None and rollout.parse_args(["--ensemble-k", "0.3"]).ensemble_k == 0.3
+    assert defaults.contact_ensemble_k is None and defaults.epsilon_mm is None
+    parsed = rollout.parse_args(["--contact-ensemble-k", "1", "--epsilon-mm", "0"])
+    assert parsed.contact_ensemble_k == 1.0 and parsed.epsilon_mm == 0.0

@@ -212,6 +212,7 @@ M = {
   "future_steps": "T_f: predicted positions averaged for the shift direction",
   "mode": "`reactive` (Algorithm 1), `no_reactive`, `force_phi_one` (φ := 1) or `detect` (contact detection from the current F/T)",
   "ensemble": "both temporal-ensemble buffers (`EnsembleConfig`, below)",
+  "contact_k": "the contact buffer's own act decay; None: `ensemble.k` for both (the authors')",
  },
  "EnsembleConfig": {
   "horizon": "chunk length T_a, 10 Hz steps",

@@ -43,7 +43,9 @@ class ReactiveConfig:
     inference_every: N_inference, control steps between policy calls; phi_threshold: δ_φ;
     force_threshold: δ_f (N) and torque_threshold: δ_τ (N·m) on the latest raw F/T magnitudes;
     epsilon: ε, shift length (m); future_steps: T_f, predicted positions averaged for the direction;
-    mode: "reactive" | "no_reactive" | "force_phi_one" | "detect"; ensemble: both buffers' config.
+    mode: "reactive" | "no_reactive" | "force_phi_one" | "detect"; ensemble: both buffers' config;
+    contact_k: the contact buffer's own "act" decay (None: ``ensemble.k``, the authors' one ensemble), so
+    that chunks sampled in contact can be trusted sooner than those of free motion.
     """
 
     inference_every: int = 8
@@ -54,6 +56,12 @@ class ReactiveConfig:
     future_steps: int = 5
     mode: ReactiveMode = "reactive"
     ensemble: EnsembleConfig = EnsembleConfig()
+    contact_k: float | None = None
+
+    @property
+    def contact_ensemble(self) -> EnsembleConfig:
+        """The contact buffer's config: ``ensemble`` with ``contact_k`` as its decay where set."""
+        return self.ensemble if self.contact_k is None else dataclasses.replace(self.ensemble, k=self.contact_k)
 
     def __post_init__(self):
         if self.mode not in _MODES:
@@ -65,6 +73,9 @@ class ReactiveConfig:
                              f"got {self.future_steps}")
         if self.ensemble.action_dim < 3:
             raise ValueError("ReactiveConfig.ensemble.action_dim must be >= 3 (xyz comes first)")
+        if not self.epsilon >= 0.0:
+            raise ValueError(f"ReactiveConfig.epsilon must be >= 0 (m), got {self.epsilon}")
+        self.contact_ensemble  # an unusable contact_k is EnsembleConfig's error
 
 
 @jax.tree_util.register_dataclass
@@ -90,7 +101,7 @@ def init_controller(cfg: ReactiveConfig, batch: int) -> Controller:
     zeros = jnp.zeros((batch,), bool)
     return Controller(
         noncontact=init_buffer(cfg.ensemble, batch),
-        contact=init_buffer(cfg.ensemble, batch),
+        contact=init_buffer(cfg.contact_ensemble, batch),
         phi=jnp.zeros((batch,), jnp.float32),
         use_contact=zeros,
         shifted=zeros,

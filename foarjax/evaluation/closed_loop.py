@@ -101,14 +101,16 @@ class EvalConfig:
 
 
 def reactive_config(switch: str, *, inference_every: Optional[int] = None, ensemble: Optional[str] = None,
-                    ensemble_k: Optional[float] = None, **overrides) -> ReactiveConfig:
+                    ensemble_k: Optional[float] = None, contact_k: Optional[float] = None,
+                    epsilon: Optional[float] = None, **overrides) -> ReactiveConfig:
     """The ``ReactiveConfig`` of a CLI switch ("on", "off", "phi1", "detect"); ``inference_every``, the
-    ensemble's ``mode`` ("act", "new", "old", "avg") and its "act" decay ``ensemble_k`` replace the authors'
-    defaults where given."""
+    ensemble's ``mode`` ("act", "new", "old", "avg"), its "act" decay ``ensemble_k``, the contact buffer's own
+    decay ``contact_k`` and the shift ``epsilon`` (m) replace the authors' defaults where given."""
     if switch not in REACTIVE_SWITCHES:
         raise ValueError(f"unknown reactive switch {switch!r}; known: {list(REACTIVE_SWITCHES)}")
-    if inference_every is not None:
-        overrides["inference_every"] = inference_every
+    for name, value in (("inference_every", inference_every), ("contact_k", contact_k), ("epsilon", epsilon)):
+        if value is not None:
+            overrides[name] = value
     for field, value in (("mode", ensemble), ("k", ensemble_k)):
         if value is not None:
             overrides["ensemble"] = dataclasses.replace(overrides.get("ensemble", EnsembleConfig()), **{field: value})

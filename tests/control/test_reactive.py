@@ -152,7 +152,8 @@ class _OracleBuffer:
 
 def _algorithm1(cfg, phis, chunks, forces, torques, tcps, steps):
     """Algorithm 1 transcribed for one environment; inference inputs indexed by inference count."""
-    buffer, contact_buffer, phi, out = _OracleBuffer(cfg.ensemble.k), _OracleBuffer(cfg.ensemble.k), 0.0, []
+    contact_k = cfg.ensemble.k if cfg.contact_k is None else cfg.contact_k
+    buffer, contact_buffer, phi, out = _OracleBuffer(cfg.ensemble.k), _OracleBuffer(contact_k), 0.0, []
     for t in range(steps):
         if t % cfg.inference_every == 0:
             i = t // cfg.inference_every
@@ -169,11 +170,13 @@ def _algorithm1(cfg, phis, chunks, forces, torques, tcps, steps):
     return out
 
 
-@pytest.mark.parametrize("period", [3, 7])
-def test_closed_loop_matches_algorithm_1_transcription(period):
+@pytest.mark.parametrize("period, contact_k", [(3, None), (7, None), (2, 2.0), (2, -0.3)])
+def test_closed_loop_matches_algorithm_1_transcription(period, contact_k):
     # Period 3 < horizon 5: chunks overlap, so the ensemble weights matter (a large k exposes them).
     # Period 7 > horizon 5: the last steps of each period are uncovered (hold still).
-    cfg = ReactiveConfig(inference_every=period, ensemble=EnsembleConfig(horizon=5, action_dim=4, k=0.5))
+    # contact_k: the contact buffer's own decay, the free-motion buffer keeping k = 0.5.
+    cfg = ReactiveConfig(inference_every=period, ensemble=EnsembleConfig(horizon=5, action_dim=4, k=0.5),
+                         contact_k=contact_k)
     batch, steps = 4, 22
     n_inf = (steps + cfg.inference_every - 1) // cfg.inference_every
     rng = np.random.default_rng(7)
@@ -223,3 +226,11 @@ def test_reset_and_bad_inputs():
         ReactiveConfig(mode="always")
     with pytest.raises(ValueError, match="future_steps"):
         dataclasses.replace(ReactiveConfig(), future_steps=30)
+    with pytest.raises(ValueError, match="EnsembleConfig.k must be a finite number"):
+        ReactiveConfig(contact_k=float("nan"))
+    with pytest.raises(ValueError, match="epsilon must be >= 0"):
+        ReactiveConfig(epsilon=-0.001)
+    cfg = ReactiveConfig(contact_k=0.3)
+    assert cfg.contact_ensemble == EnsembleConfig(k=0.3) and ReactiveConfig().contact_ensemble == EnsembleConfig()
+    ctrl = init_controller(cfg, 2)
+    assert ctrl.contact.cfg.k == 0.3 and ctrl.noncontact.cfg.k == 0.01
