@@ -16,6 +16,8 @@ is whether the error gets below that, and after how many samples.
         --scenes 50 --out runs/localization_probe
 
 Prints a table per evaluation; writes ``probe.json`` and ``probe.png`` into ``--out`` (atomically).
+The train/eval loop (``train_and_evaluate`` over a ``SceneSource``) also scores rendered wipe scenes in
+experiments/cloud_resolution.py.
 """
 
 from __future__ import annotations
