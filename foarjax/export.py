@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"foarjax.export: {err}", file=sys.stderr)
         return 2
     print(f"exported step {report['step']} ({report['weights']} weights, {report['weights_dtype']}) to {report['path']}: "
-          f"{report['bytes'] / 2**20:.1f} MB (the training checkpoint: {report['source_bytes'] / 2**20:.1f} MB)")
+          f"{report['bytes'] / 2**20:.1f} MB (its source checkpoint: {report['source_bytes'] / 2**20:.1f} MB)")
     return 0
 
 
