@@ -94,6 +94,7 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     from foarjax.common.atomic_io import write_text_atomic
     from foarjax.runs.artifacts import latest_run, load_trained_policy, run_folder_of
     from foarjax.sim.scene import CONTROL_DT
+    from foarjax.common.interrupts import raise_if_interrupted
 
     ckpt = args.ckpt if args.ckpt is not None else latest_run()
     trained = load_trained_policy(ckpt, expected_policy=args.policy)
@@ -115,6 +116,7 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
 
     with tqdm(total=eval_cfg.episodes, unit="ep", disable=args.quiet, desc="rollout") as bar:
         def progress(done, total):
+            raise_if_interrupted()  # a Ctrl-C whose first raise a finalizer swallowed
             bar.update(min(eval_cfg.batch, eval_cfg.episodes - bar.n))
 
         result = ev.evaluate(task, trained, eval_cfg, progress=progress)

@@ -34,6 +34,26 @@ def test_raise_on_signals_raises_where_the_program_is():
     assert info.value.signum == signal.SIGINT and exit_code(signal.SIGINT) == 130
 
 
+def test_a_signal_swallowed_by_a_finalizer_is_raised_at_the_next_safe_point():
+    """Python ignores an exception raised in a finalizer ("Exception ignored in ..."): the signal stays
+    pending and raise_if_interrupted() raises it again; outside the context nothing is pending."""
+    import weakref
+
+    from foarjax.common.interrupts import raise_if_interrupted
+
+    class Thing:
+        pass
+
+    with pytest.raises(Interrupted) as info:
+        with raise_on_signals():
+            thing = Thing()
+            weakref.finalize(thing, lambda: os.kill(os.getpid(), signal.SIGINT))
+            del thing  # the finalizer runs: the handler's raise is swallowed there
+            raise_if_interrupted()  # ... and raised here
+    assert info.value.signum == signal.SIGINT
+    raise_if_interrupted()  # the context has exited: nothing pending
+
+
 @pytest.fixture(scope="module")
 def dataset(short_wipe_demos):
     return short_wipe_demos

@@ -69,9 +69,31 @@ class StopRequests(_Handlers):
         self.signum = signum
 
 
+_PENDING: list[int] = []  # signals raise_on_signals' handler raised, until its context exits
+
+
 def raise_on_signals() -> _Handlers:
-    """A context in which SIGINT and SIGTERM raise ``Interrupted`` where the program is."""
+    """A context in which SIGINT and SIGTERM raise ``Interrupted`` where the program is. A signal that lands
+    in a finalizer or a ``__del__`` has its exception swallowed by Python ("Exception ignored in ..."); it
+    stays pending, and ``raise_if_interrupted()`` at the program's next safe point (a batch boundary) raises
+    it again."""
     def handler(signum, frame):
+        _PENDING.append(signum)
         raise Interrupted(signum)
 
-    return _Handlers(handler)
+    class _Raising(_Handlers):
+        def __enter__(self):
+            _PENDING.clear()
+            return super().__enter__()
+
+        def __exit__(self, *exc) -> None:
+            _PENDING.clear()
+            super().__exit__(*exc)
+
+    return _Raising(handler)
+
+
+def raise_if_interrupted() -> None:
+    """Raise ``Interrupted`` again for a signal whose first raise was swallowed (see ``raise_on_signals``)."""
+    if _PENDING:
+        raise Interrupted(_PENDING[0])
