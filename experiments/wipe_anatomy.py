@@ -155,8 +155,9 @@ def main(argv=None) -> int:
     from foarjax.common.geometry import rotation_6d_to_matrix
     from foarjax.data import open_dataset
     from foarjax.data.augment import state_part
-    from foarjax.evaluation.closed_loop import (EvalConfig, evaluate, evaluated_keys, make_eval_task, reactive_config,
+    from foarjax.evaluation.closed_loop import (EvalConfig, evaluate, evaluated_keys, make_eval_task,
                                                 reset_and_render_keys)
+    from foarjax.rollout import reactive_of_args
     from foarjax.runs.artifacts import load_trained_policy
     from foarjax.sim.experts.wipe import ExpertConfig
 
@@ -170,10 +171,7 @@ def main(argv=None) -> int:
         return 2
     batch = args.batch or args.episodes
     cfg = EvalConfig(episodes=args.episodes, batch=batch, seed=args.seed, video_episodes=0,
-                     reactive=reactive_config(args.reactive, inference_every=args.inference_every,
-                                              ensemble=args.ensemble, ensemble_k=args.ensemble_k,
-                                              contact_k=args.contact_ensemble_k,
-                                              epsilon=None if args.epsilon_mm is None else args.epsilon_mm / 1e3))
+                     reactive=reactive_of_args(args))
     task = make_eval_task(trained, cfg)
     out = evaluate(task, trained, cfg)
     traj, metrics = out["trajectory"], out["metrics"]

@@ -82,6 +82,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def reactive_of_args(args: argparse.Namespace):
+    """The ``ReactiveConfig`` of the controller flags (--reactive, --inference-every, --ensemble, --ensemble-k,
+    --contact-ensemble-k, --epsilon-mm), shared by every command that takes them."""
+    from foarjax.evaluation.closed_loop import reactive_config
+
+    return reactive_config(args.reactive, inference_every=args.inference_every, ensemble=args.ensemble,
+                           ensemble_k=args.ensemble_k, contact_k=args.contact_ensemble_k,
+                           epsilon=None if args.epsilon_mm is None else args.epsilon_mm / 1000.0)
+
+
 def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     """Load the policy, run the episodes, write metrics.json, videos and the plot; returns the summary."""
     import jax
@@ -99,9 +109,7 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     ckpt = args.ckpt if args.ckpt is not None else latest_run()
     trained = load_trained_policy(ckpt, expected_policy=args.policy)
     batch = args.batch or min(args.episodes, 2)
-    reactive = ev.reactive_config(args.reactive, inference_every=args.inference_every, ensemble=args.ensemble,
-                                  ensemble_k=args.ensemble_k, contact_k=args.contact_ensemble_k,
-                                  epsilon=None if args.epsilon_mm is None else args.epsilon_mm / 1000.0)
+    reactive = reactive_of_args(args)
     eval_cfg = ev.EvalConfig(episodes=args.episodes, batch=min(batch, args.episodes), max_steps=args.max_steps,
                              reactive=reactive, disturbance=args.disturbance,
                              seed=args.seed, video_episodes=min(args.videos, batch), inference_dtype=args.dtype,
