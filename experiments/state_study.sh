@@ -24,6 +24,7 @@
 #   default 240), EVAL_SEED (default 0), BATCH (evaluation environments per batch, default: all episodes),
 #   EVAL_ARGS (more rollout flags, e.g. "--inference-every 4") with EVAL_TAG (a suffix of the evaluation's
 #   folder, e.g. -every4, so evaluations with other flags live side by side),
+#   EXPORT_ARGS (more export flags, e.g. "--weights-dtype float16": half the size, for committing or bringing back),
 #   TRAIN_ARGS (more train flags, e.g. "--train.batch_size=256 --policy.head_down_dims=(128,256)"),
 #   EXPERT (the demos' scripted expert, foarjax.demos --expert: true (default) or ft; with ft the demos go into
 #   data/T-state-ft and the runs into runs/T-P-state-ft, so both studies can live side by side; any other
@@ -69,7 +70,7 @@ for st in "$@"; do
       log "curve rc=$?"; tail -12 "$R/curve_$t-$p$rsfx.log" ;;
     export)
       rm -rf "exports/$t/$p-state$rsfx"; mkdir -p "exports/$t"
-      python3 -m foarjax.export --ckpt "$run" --out "exports/$t/$p-state$rsfx" > "$R/export_$t-$p$rsfx.log" 2>&1
+      python3 -m foarjax.export --ckpt "$run" --out "exports/$t/$p-state$rsfx" ${EXPORT_ARGS:-} > "$R/export_$t-$p$rsfx.log" 2>&1
       log "export rc=$?"; tail -3 "$R/export_$t-$p$rsfx.log"
       tar czf "export_${t}_$p$rsfx.tgz" -C exports "$t/$p-state$rsfx"
       split_parts "export_${t}_$p$rsfx.tgz" ;;
