@@ -37,8 +37,9 @@ sys.path.insert(0, ROOT)
 from foarjax.common.atomic_io import write_json_atomic  # noqa: E402
 
 ROWS = ("anchor", "paper", "small", "flat", "demos", "compile", "eval1000")
-# each row's own cap (s): a row that hangs or runs slow takes only its share of the job
-ROW_CAPS = {"anchor": 150, "paper": 150, "small": 200, "flat": 200, "demos": 240, "compile": 300, "eval1000": 240}
+# each row's own cap (s): a row that hangs or runs slow takes only its share of the job (the anchor, eager and
+# compiled train steps and two inference modes, took 153 s on one H100)
+ROW_CAPS = {"anchor": 240, "paper": 150, "small": 200, "flat": 200, "demos": 240, "compile": 300, "eval1000": 240}
 
 
 def sizes(quick: bool) -> dict:
