@@ -82,6 +82,23 @@ def test_demos_put_down_by_feel_without_the_ft_expert_is_one_line(tmp_path, caps
     assert not out.exists()
 
 
+@pytest.mark.parametrize("item, message", [("progress_blocks", "--task-config expects FIELD=VALUE"),
+                                           ("no_such_field=1", "WipeConfig has no field 'no_such_field'"),
+                                           ("progress_blocks=(4, 3)", "must split the ink grid")])
+def test_demos_with_a_bad_task_config_is_one_line(tmp_path, capsys, item, message):
+    """The syntax is checked while parsing (argparse's usage line, then the error), the field and its value
+    when the task is built, before anything runs."""
+    out = tmp_path / "data"
+    try:
+        code = demos.main(["--task", "wipe", "--num", "1", "--no-render", "--out", str(out), "--quiet",
+                           "--task-config", item])
+    except SystemExit as stop:
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code == 2 and message in err.strip().splitlines()[-1] and "Traceback" not in err
+    assert not out.exists()
+
+
 def test_open3d_without_libusb_gets_a_one_line_hint_and_an_ascii_cloud(tmp_path, monkeypatch):
     import numpy as np
 

@@ -196,3 +196,24 @@ def test_unknown_expert_is_one_clear_error(capsys):
         generate.DemoRequest(expert="true", put_down="feel").checked()
     with pytest.raises(ValueError, match="--put-down feel needs --expert ft on wipe"):
         generate.DemoRequest(task="peel", expert="ft", put_down="feel").checked()
+
+
+def test_task_config_reaches_the_task_and_the_dataset(tmp_path, monkeypatch):
+    """--task-config FIELD=VALUE changes the task's config (parsed as a Python literal) before the collector
+    sees the task, and the dataset records the changed config, so training rebuilds the same state."""
+    from foarjax.data import open_dataset
+    from foarjax.sim import rollout
+
+    seen = {}
+
+    def fake_collector(task, **kwargs):
+        seen.update(blocks=task.cfg.progress_blocks, pool=task.cfg.progress_pool, state_dim=task.state_dim)
+        return lambda keys: keyed_rollout(keys, t_max=4)
+
+    monkeypatch.setattr(rollout, "make_collector", fake_collector)
+    args = demos.parse_args(["--num", "2", "--no-render", "--out", str(tmp_path / "d"), "--quiet",
+                             "--task-config", "progress_blocks=(4, 5)", "--task-config", "progress_pool=any"])
+    generate.generate_demos(args.request)
+    assert seen["blocks"] == (4, 5) and seen["pool"] == "any"
+    config = open_dataset(tmp_path / "d").meta["generator_config"]["task_config"]
+    assert config["progress_blocks"] == [4, 5] and config["progress_pool"] == "any"

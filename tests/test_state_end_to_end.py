@@ -281,3 +281,28 @@ def test_ft_sensitivity_cli_on_a_tiny_state_run(state_runs, tmp_path, capsys):
     assert ft_sensitivity.main(["--ckpt", full["run_dir"], "--data", str(tmp / "data"), "--phase", "9",
                                 "--out", out]) == 2
     assert "no frame of phase 9" in capsys.readouterr().err
+
+
+def test_a_dataset_made_with_another_task_config_trains_and_evaluates_with_it(tmp_path):
+    """demos with wipe's progress_blocks=(4, 5) "any" (a 54-entry state instead of 42): the trainer sizes the
+    policy and the state augmentation's layout from the dataset's recorded task config, and evaluation
+    rebuilds that task, so its observations fit the policy."""
+    from foarjax.collect import DemoRequest, generate_demos
+    from foarjax.training.configs import dataset_task
+
+    data = tmp_path / "data"
+    generate_demos(DemoRequest(task=TASK, num=2, out=str(data), render=False, max_steps=6, progress=False,
+                               task_config=("progress_blocks=(4, 5)", "progress_pool=any")))
+    run = train_loop.RunConfig(task=TASK, policy=POLICY, preset="tiny", obs="state", steps=2, log_every=1,
+                               data_dir=str(data), out_dir=str(tmp_path / "run"))
+    assert dataset_task(run).cfg.progress_blocks == (4, 5)
+    assert dataset_task(dataclasses.replace(run, data_dir=str(tmp_path / "none"))).state_dim == sim.make(TASK).state_dim
+    cfgs = train_loop.resolve_configs(run, ["train.total_steps=2", "pipeline.augment.state_translation=0.03"])
+    assert cfgs.policy.state_dim == 54 == sim.make(TASK).state_dim + 12
+    result = train_loop.train(cfgs, progress=False, log=lambda *_: None)
+    trained = load_trained_policy(result["run_dir"])
+    eval_cfg = ev.EvalConfig(episodes=1, batch=1, max_steps=4, video_episodes=0, seed=0)
+    task = ev.make_eval_task(trained, eval_cfg)
+    assert task.cfg.progress_pool == "any" and task.state_dim == 54
+    out = ev.evaluate(task, trained, eval_cfg)
+    assert np.all(np.isfinite(out["trajectory"]["action"]))

@@ -35,7 +35,10 @@ class DemoRequest:
     expert's (``foarjax.sim.rollout``; 0 = none); ``contact_noise_xy`` (m) the same sideways, in world x and y.
     ``put_down`` ("memory" | "feel", wipe tasks with
     ``expert="ft"`` only): the F/T expert puts the eraser down at the height corrected by the grasp error it
-    measured on the board, or lowers it until the F/T feels the table (``ExpertConfig.put_down``)."""
+    measured on the board, or lowers it until the F/T feels the table (``ExpertConfig.put_down``).
+    ``task_config``: ``"field=value"`` changes to the task's config (``foarjax.common.config.apply_overrides``,
+    dotted for nested fields, e.g. ``"progress_blocks=(4, 5)"``); the dataset records the config, so training
+    and evaluation rebuild the same task."""
     task: str = "wipe"
     num: int = 8
     out: Optional[str] = None
@@ -51,6 +54,7 @@ class DemoRequest:
     contact_noise: float = 0.0
     contact_noise_xy: float = 0.0
     put_down: str = "memory"
+    task_config: tuple[str, ...] = ()
     progress: bool = True
 
     def checked(self) -> "DemoRequest":
@@ -76,6 +80,9 @@ class DemoRequest:
                              f"{self.expert} on {self.task}")
         if self.disturbance != "none" and self.task != "wipe_general":
             raise ValueError(f"--disturbance {self.disturbance} applies to wipe_general only, not {self.task}")
+        for item in self.task_config:
+            if "=" not in item:
+                raise ValueError(f"--task-config expects FIELD=VALUE, e.g. 'progress_blocks=(4, 5)'; got {item!r}")
         if self.camera is not None and (len(self.camera) != 2 or min(self.camera) < 1):
             raise ValueError(f"camera must be (width, height) with positive integers, got {self.camera}")
         return dataclasses.replace(self, out=self.out or os.path.join("data", self.task),
@@ -83,17 +90,31 @@ class DemoRequest:
 
 
 def build_task(request: "DemoRequest"):
-    """The task object with the request's changes to its config (camera, disturbance) applied."""
+    """The task object with the request's changes to its config (``task_config``, camera, disturbance) applied;
+    ValueError naming a bad field or value."""
     from foarjax import sim
+    from foarjax.common.config import apply_overrides
 
     task = sim.make(request.task)
     changes = {}
+    if request.task_config:
+        try:
+            cfg = apply_overrides(task.cfg, list(request.task_config))
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"--task-config: {err}") from None
+        changes = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
+                   if getattr(cfg, f.name) != getattr(task.cfg, f.name)}
     if request.camera is not None:
         width, height = request.camera
-        changes["camera"] = dataclasses.replace(task.cfg.camera, width=width, height=height)
+        changes["camera"] = dataclasses.replace(changes.get("camera", task.cfg.camera), width=width, height=height)
     if request.disturbance != "none":
         changes["disturbance"] = disturbance_name(request.disturbance)
-    return sim.make(request.task, **changes) if changes else task
+    if not changes:
+        return task
+    try:
+        return sim.make(request.task, **changes)
+    except (ValueError, TypeError) as err:  # a value the task itself rejects
+        raise ValueError(f"the task's config: {err}") from None
 
 
 def episode_seeds(seed: int, num: int):

@@ -110,10 +110,31 @@ def resolve_configs(run_cfg: RunConfig, overrides: list[str] | tuple[str, ...] =
         raise ValueError(f"policy.name={cfgs.policy.name!r} contradicts run.policy={cfgs.run.policy!r}; set "
                          "--policy instead")
     if cfgs.policy.obs == "state" and cfgs.policy.state_dim == 0:
-        state_dim = sim.make(run_cfg.task).state_dim
+        state_dim = dataset_task(run_cfg).state_dim
         cfgs = dataclasses.replace(cfgs, policy=dataclasses.replace(cfgs.policy, state_dim=state_dim))
     check_pipeline_matches(cfgs.pipeline, cfgs.policy)
     return cfgs
+
+
+def dataset_task(run_cfg: RunConfig, meta: dict | None = None):
+    """The task as the run's dataset was made: the config changes its generator recorded applied (e.g. wipe's
+    ``progress_blocks``, which sizes the state). ``meta``: the dataset's meta.json if already open, else it is
+    read from the run's data folder; the default task when there is no dataset yet (the trainer then generates
+    one with the defaults) or its meta.json cannot be read (validation says why later)."""
+    import json
+
+    from foarjax import sim
+    from foarjax.data.writer import META_FILE
+
+    if meta is None:
+        try:
+            with open(os.path.join(run_cfg.data_dir or os.path.join("data", run_cfg.task), META_FILE)) as f:
+                meta = json.load(f)
+        except (OSError, ValueError):
+            meta = {}
+    generator = meta.get("generator_config") if isinstance(meta, dict) else None
+    task_config = generator.get("task_config") if isinstance(generator, dict) else None
+    return sim.make(run_cfg.task, **artifacts.task_overrides(run_cfg.task, task_config))
 
 
 def _search_method_from_env(cfgs: RunConfigs) -> RunConfigs:

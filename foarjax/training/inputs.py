@@ -56,9 +56,9 @@ def make_loop_functions(cfgs, policy, dataset, norm_stats: dict, mesh, *, phase=
     phase("upload_s")
     layout = None
     if cfgs.pipeline.obs == "state" and cfgs.pipeline.augment.state_motion:
-        from foarjax import sim
+        from foarjax.training.configs import dataset_task
 
-        layout = sim.make(cfgs.run.task).state_layout()
+        layout = dataset_task(cfgs.run, dataset.meta).state_layout()  # the task that made the dataset
     sampler = make_batch_sampler(device_data, cfgs.pipeline, norm_stats, state_layout=layout)
     sample_batch, sampler_data = make_sampler_step(
         sampler, mesh, cfgs.train.batch_size, jax.random.fold_in(jax.random.PRNGKey(cfgs.train.seed), DATA_KEY_SALT))

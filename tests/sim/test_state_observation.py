@@ -87,3 +87,31 @@ def test_wipe_coarse_progress_follows_the_ink():
                                ink.reshape(4, 4, 2, 5).mean(axis=(1, 3)).reshape(-1), atol=1e-7)
     cleared = state.replace(task=dict(state.task, ink=jnp.zeros_like(state.task["ink"])))
     np.testing.assert_array_equal(np.asarray(task.coarse_progress(cleared)), np.zeros(8))
+
+
+def test_wipe_progress_blocks_and_any_pool_against_numpy():
+    """progress_blocks (4, 5) with progress_pool "any": one entry per 4 x 2 cells, 1.0 where any cell is inked,
+    on a fresh random ink grid and on a grid with a single inked cell; the state grows to match."""
+    task = sim.make("wipe", progress_blocks=(4, 5), progress_pool="any")
+    state = jax.jit(task.reset)(jax.random.PRNGKey(2))
+    grid = np.random.default_rng(11).random((16, 10)) < 0.15
+    one = np.zeros((16, 10), bool)
+    one[13, 9] = True  # the far corner: block (3, 4), the last entry
+    for ink in (grid, one):
+        inked = state.replace(task=dict(state.task, ink=jnp.asarray(ink)))
+        want = ink.reshape(4, 4, 5, 2).any(axis=(1, 3)).reshape(-1).astype(np.float32)
+        np.testing.assert_array_equal(np.asarray(task.coarse_progress(inked)), want)
+    assert np.asarray(task.coarse_progress(inked))[-1] == 1.0 and np.asarray(task.coarse_progress(inked))[:-1].sum() == 0
+    assert dict(task.state_layout())["coarse_progress"] == 20
+    assert task.state_dim == sim.make("wipe").state_dim + 12
+    mean = sim.make("wipe", progress_blocks=(4, 5))  # the default pool: the inked fraction of each block
+    np.testing.assert_allclose(np.asarray(mean.coarse_progress(state.replace(task=dict(state.task, ink=jnp.asarray(grid))))),
+                               grid.reshape(4, 4, 5, 2).mean(axis=(1, 3)).reshape(-1), atol=1e-7)
+
+
+@pytest.mark.parametrize("overrides, message", [({"progress_blocks": (4, 3)}, "must split the ink grid"),
+                                                ({"progress_blocks": (0, 5)}, "must split the ink grid"),
+                                                ({"progress_pool": "max"}, "must be 'mean' or 'any'")])
+def test_wipe_bad_progress_config_is_one_clear_error(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        sim.make("wipe", **overrides)

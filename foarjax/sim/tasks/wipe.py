@@ -70,6 +70,12 @@ class WipeConfig:
     board_half_size: Vec3 = (0.16, 0.11, 0.008)
     ink_half_extent: Vec2 = (0.12, 0.075)
     ink_grid: tuple[int, int] = (16, 10)
+    # the state observation's coarse progress (``coarse_progress``): the ink grid pooled into this many equal
+    # blocks (along the board's x, y), each block's inked fraction ("mean") or 1 where any cell of it is
+    # inked ("any"). (4, 5) "any" gives each band of the expert's rows its own blocks and shows a single
+    # inked cell as clearly as a full block (docs/reference/state_observations.md)
+    progress_blocks: tuple[int, int] = (4, 2)
+    progress_pool: Literal["mean", "any"] = "mean"
     ink_strokes: int = 3
     ink_stroke_radius: float = 0.022
     board_x: Vec2 = (0.50, 0.58)
@@ -118,6 +124,11 @@ class WipeTask(Task):
             raise ValueError(f"WipeConfig.disturbance: unknown {cfg.disturbance!r}; known: {list(DISTURBANCES)}")
         if cfg.disturbance != "none" and not cfg.general:
             raise ValueError("disturbances are defined for wipe_general only (set general=True)")
+        if cfg.progress_pool not in ("mean", "any"):
+            raise ValueError(f"WipeConfig.progress_pool must be 'mean' or 'any', got {cfg.progress_pool!r}")
+        if len(cfg.progress_blocks) != 2 or any(b < 1 or n % b for n, b in zip(cfg.ink_grid, cfg.progress_blocks)):
+            raise ValueError(f"WipeConfig.progress_blocks {tuple(cfg.progress_blocks)} must split the ink grid "
+                             f"{tuple(cfg.ink_grid)} into equal blocks (each a divisor of its grid axis), e.g. (4, 5)")
         self.handle_width = 2 * cfg.handle_half_size[1]
         super().__init__(cfg)
         import mujoco
@@ -312,8 +323,10 @@ class WipeTask(Task):
         return -self.robot_cfg.tcp_depth - pad_bottom[2]
 
     def coarse_progress(self, state: State) -> jnp.ndarray:
-        """(8,) the fraction of each 4 x 2 block of the ink grid (16 x 10 cells) still inked."""
-        return pool_cells(state.task["ink"], (4, 2))
+        """(bx * by,) for ``progress_blocks`` (bx, by) (default 4 x 2 of the 16 x 10 ink cells): each block's
+        fraction still inked, or with ``progress_pool="any"`` 1.0 where any of its cells is inked; row-major."""
+        pooled = pool_cells(state.task["ink"], tuple(self.cfg.progress_blocks))
+        return (pooled > 0).astype(jnp.float32) if self.cfg.progress_pool == "any" else pooled
 
     def episode_diagnostics(self, state: State) -> dict:
         """``grasp_height`` (m): ``tcp_height_above_pad`` of the last grasp that closed (the experts grasp
