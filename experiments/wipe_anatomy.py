@@ -49,12 +49,18 @@ def stop_places(stop: np.ndarray, lifted: np.ndarray, on_board: np.ndarray) -> t
     return place, step
 
 
+def row_of(y: np.ndarray, rows: int, spacing: float) -> np.ndarray:
+    """(...) int: the expert's row (0 = the first, at -y) nearest each board-frame ``y`` (...): row centres
+    ``spacing`` apart, symmetric about the board's centre line, so the edges lie half-way between."""
+    centres = (np.arange(rows) - (rows - 1) / 2) * spacing
+    return np.argmin(np.abs(np.asarray(y)[..., None] - centres), axis=-1)
+
+
 def row_shares(y: np.ndarray, contact: np.ndarray, rows: int, spacing: float) -> np.ndarray:
     """(E, rows) share of each episode's contact steps whose board-frame ``y`` (E, T) falls in each of the
     expert's rows (centres ``spacing`` apart, symmetric about the board's centre line, edges half-way
     between); NaN for an episode without a contact step."""
-    centres = (np.arange(rows) - (rows - 1) / 2) * spacing
-    band = np.argmin(np.abs(y[..., None] - centres), axis=-1)
+    band = row_of(y, rows, spacing)
     counts = np.stack([np.sum(contact & (band == r), axis=1) for r in range(rows)], axis=1).astype(np.float64)
     total = counts.sum(axis=1, keepdims=True)
     return np.where(total > 0, counts / np.maximum(total, 1), np.nan)
