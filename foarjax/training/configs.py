@@ -125,10 +125,11 @@ def dataset_task(run_cfg: RunConfig, meta: dict | None = None):
 
     from foarjax import sim
     from foarjax.data.writer import META_FILE
+    from foarjax.training.dataset import DATA_ROOT  # here, not at the top: that module imports this one
 
     if meta is None:
         try:
-            with open(os.path.join(run_cfg.data_dir or os.path.join("data", run_cfg.task), META_FILE)) as f:
+            with open(os.path.join(run_cfg.data_dir or os.path.join(DATA_ROOT, run_cfg.task), META_FILE)) as f:
                 meta = json.load(f)
         except (OSError, ValueError):
             meta = {}

@@ -15,7 +15,7 @@ from foarjax.policy import PolicyConfig
 from foarjax.runs import artifacts
 from foarjax.training.configs import RunConfig, RunConfigs
 
-DATA_ROOT = "data"  # as foarjax.training.configs.dataset_task assumes
+DATA_ROOT = "data"
 DEFAULT_NUM_DEMOS = 8  # episodes generated when the default dataset folder is empty
 
 
