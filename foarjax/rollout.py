@@ -102,9 +102,9 @@ def evaluate_run(args: argparse.Namespace, *, log=print) -> dict:
     from foarjax.evaluation import stats
     from foarjax.common.config import to_dict
     from foarjax.common.atomic_io import write_text_atomic
+    from foarjax.common.interrupts import raise_if_interrupted
     from foarjax.runs.artifacts import latest_run, load_trained_policy, run_folder_of
     from foarjax.sim.scene import CONTROL_DT
-    from foarjax.common.interrupts import raise_if_interrupted
 
     ckpt = args.ckpt if args.ckpt is not None else latest_run()
     trained = load_trained_policy(ckpt, expected_policy=args.policy)

@@ -72,25 +72,32 @@ class StopRequests(_Handlers):
 _PENDING: list[int] = []  # signals raise_on_signals' handler raised, until its context exits
 
 
+class _RaisingHandlers(_Handlers):
+    """Handlers that raise ``Interrupted`` and remember the signal while the context is open."""
+
+    def __init__(self):
+        super().__init__(self._raise)
+
+    @staticmethod
+    def _raise(signum, frame):
+        _PENDING.append(signum)
+        raise Interrupted(signum)
+
+    def __enter__(self):
+        _PENDING.clear()
+        return super().__enter__()
+
+    def __exit__(self, *exc) -> None:
+        _PENDING.clear()
+        super().__exit__(*exc)
+
+
 def raise_on_signals() -> _Handlers:
     """A context in which SIGINT and SIGTERM raise ``Interrupted`` where the program is. A signal that lands
     in a finalizer or a ``__del__`` has its exception swallowed by Python ("Exception ignored in ..."); it
     stays pending, and ``raise_if_interrupted()`` at the program's next safe point (a batch boundary) raises
     it again."""
-    def handler(signum, frame):
-        _PENDING.append(signum)
-        raise Interrupted(signum)
-
-    class _Raising(_Handlers):
-        def __enter__(self):
-            _PENDING.clear()
-            return super().__enter__()
-
-        def __exit__(self, *exc) -> None:
-            _PENDING.clear()
-            super().__exit__(*exc)
-
-    return _Raising(handler)
+    return _RaisingHandlers()
 
 
 def raise_if_interrupted() -> None:

@@ -121,20 +121,16 @@ def dataset_task(run_cfg: RunConfig, meta: dict | None = None):
     ``progress_blocks``, which sizes the state). ``meta``: the dataset's meta.json if already open, else it is
     read from the run's data folder; the default task when there is no dataset yet (the trainer then generates
     one with the defaults) or its meta.json cannot be read (validation says why later)."""
-    import json
-
     from foarjax import sim
-    from foarjax.data.writer import META_FILE
+    from foarjax.data.validate import DatasetError, load_meta
     from foarjax.training.dataset import DATA_ROOT  # here, not at the top: that module imports this one
 
     if meta is None:
         try:
-            with open(os.path.join(run_cfg.data_dir or os.path.join(DATA_ROOT, run_cfg.task), META_FILE)) as f:
-                meta = json.load(f)
-        except (OSError, ValueError):
+            meta = load_meta(run_cfg.data_dir or os.path.join(DATA_ROOT, run_cfg.task))
+        except (DatasetError, OSError):
             meta = {}
-    generator = meta.get("generator_config") if isinstance(meta, dict) else None
-    task_config = generator.get("task_config") if isinstance(generator, dict) else None
+    task_config = (meta.get("generator_config") or {}).get("task_config")
     return sim.make(run_cfg.task, **artifacts.task_overrides(run_cfg.task, task_config))
 
 

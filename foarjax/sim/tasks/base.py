@@ -105,10 +105,15 @@ def hold_if_stopped(task_state: dict, action: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(task_state["stopped"], task_state["stop_target"], action)
 
 
+def splits_evenly(shape: tuple[int, ...], blocks: tuple[int, ...]) -> bool:
+    """Whether a grid of ``shape`` cells splits into ``blocks`` equal blocks (one positive divisor per axis)."""
+    return len(blocks) == len(shape) and all(b >= 1 and n % b == 0 for n, b in zip(shape, blocks))
+
+
 def pool_cells(cells: jnp.ndarray, blocks: tuple[int, ...]) -> jnp.ndarray:
     """(prod(blocks),) float32: the fraction of True cells in each of ``blocks`` equal blocks of a boolean
     cell grid (each grid axis must divide evenly by its block count), row-major."""
-    if len(blocks) != cells.ndim or any(n % b for n, b in zip(cells.shape, blocks)):
+    if not splits_evenly(cells.shape, blocks):
         raise ValueError(f"pool_cells: grid {cells.shape} does not split into {blocks} equal blocks")
     split = [d for n, b in zip(cells.shape, blocks) for d in (b, n // b)]
     return jnp.mean(cells.reshape(split).astype(jnp.float32), axis=tuple(range(1, 2 * cells.ndim, 2))).reshape(-1)

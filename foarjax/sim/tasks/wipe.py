@@ -40,7 +40,7 @@ from foarjax.sim.ft_sensor import FTSensorConfig
 from foarjax.sim.robot import TCP_IN_GRIPPER, RobotConfig
 from foarjax.sim.scene import CONTROL_DT, SceneParts
 from foarjax.sim.tasks.base import (State, Task, hold_if_stopped, latch_protective_stop, pair_normal_force,
-                                    pool_cells, protective_stop_fields)
+                                    pool_cells, protective_stop_fields, splits_evenly)
 from foarjax.sim.tasks.registry import replace_config
 from foarjax.common.disturbances import DISTURBANCE_ALIASES, DISTURBANCES, disturbance_name  # noqa: F401
 
@@ -126,7 +126,7 @@ class WipeTask(Task):
             raise ValueError("disturbances are defined for wipe_general only (set general=True)")
         if cfg.progress_pool not in ("mean", "any"):
             raise ValueError(f"WipeConfig.progress_pool must be 'mean' or 'any', got {cfg.progress_pool!r}")
-        if len(cfg.progress_blocks) != 2 or any(b < 1 or n % b for n, b in zip(cfg.ink_grid, cfg.progress_blocks)):
+        if not splits_evenly(tuple(cfg.ink_grid), tuple(cfg.progress_blocks)):
             raise ValueError(f"WipeConfig.progress_blocks {tuple(cfg.progress_blocks)} must split the ink grid "
                              f"{tuple(cfg.ink_grid)} into equal blocks (each a divisor of its grid axis), e.g. (4, 5)")
         self.handle_width = 2 * cfg.handle_half_size[1]
