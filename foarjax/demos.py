@@ -64,6 +64,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="change a field of the task's config (repeatable; dotted for nested fields), e.g. "
                              "'progress_blocks=(4, 5)' 'progress_pool=any' for wipe's state progress; the dataset "
                              "records it and training and evaluation use it")
+    parser.add_argument("--expert-config", action="append", default=[], metavar="FIELD=VALUE",
+                        help="change a field of the task expert's config (repeatable), e.g. 'wipe_end=path' for a "
+                             "wipe expert that always wipes its whole zigzag; the dataset records it")
     parser.add_argument("--max-steps", type=int, default=None,
                         help="cap the episode length in control steps at 10 Hz (default: the task's)")
     parser.add_argument("--camera", default=None, metavar="WxH", help="camera resolution, e.g. 64x48 (default: the task's, 128x96)")
@@ -86,7 +89,7 @@ def parse_args(argv=None) -> argparse.Namespace:
             disturbance=args.disturbance, expert=args.expert, max_steps=args.max_steps, camera=camera,
             contact_noise=args.contact_noise_mm / 1000.0,
             contact_noise_xy=args.contact_noise_xy_mm / 1000.0, put_down=args.put_down,
-            task_config=tuple(args.task_config),
+            task_config=tuple(args.task_config), expert_config=tuple(args.expert_config),
             overwrite=args.overwrite, steps_per_call=args.steps_per_call, progress=not args.quiet).checked()
     except ValueError as err:
         parser.error(str(err))

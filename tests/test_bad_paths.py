@@ -99,6 +99,23 @@ def test_demos_with_a_bad_task_config_is_one_line(tmp_path, capsys, item, messag
     assert not out.exists()
 
 
+@pytest.mark.parametrize("item, message", [("wipe_end", "--expert-config expects FIELD=VALUE"),
+                                           ("no_such_field=1", "ExpertConfig has no field 'no_such_field'"),
+                                           ("wipe_end=pass", "wipe_end: 'pass' is not one of ('ink', 'path')")])
+def test_demos_with_a_bad_expert_config_is_one_line(tmp_path, capsys, item, message):
+    """As --task-config: the syntax is checked while parsing, the field and its value against the task
+    expert's config before anything runs."""
+    out = tmp_path / "data"
+    try:
+        code = demos.main(["--task", "wipe", "--num", "1", "--no-render", "--out", str(out), "--quiet",
+                           "--expert", "ft", "--expert-config", item])
+    except SystemExit as stop:
+        code = stop.code
+    err = capsys.readouterr().err
+    assert code == 2 and message in err.strip().splitlines()[-1] and "Traceback" not in err
+    assert not out.exists()
+
+
 def test_open3d_without_libusb_gets_a_one_line_hint_and_an_ascii_cloud(tmp_path, monkeypatch):
     import numpy as np
 

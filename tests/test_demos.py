@@ -198,6 +198,36 @@ def test_unknown_expert_is_one_clear_error(capsys):
         generate.DemoRequest(task="peel", expert="ft", put_down="feel").checked()
 
 
+@pytest.mark.parametrize("expert, put_down, items, overrides", [
+    ("ft", "memory", ["wipe_end=path"], {"grasp_knowledge": "ft", "wipe_end": "path"}),
+    ("ft", "feel", ["wipe_end=path", "rows=4"], {"grasp_knowledge": "ft", "put_down": "feel", "wipe_end": "path",
+                                                 "rows": 4}),
+    ("true", "memory", ["wipe_end=path"], {"wipe_end": "path"}),
+    ("true", "memory", ["wipe_end=ink"], None)])
+def test_expert_config_reaches_the_collector_and_the_dataset(tmp_path, monkeypatch, expert, put_down, items,
+                                                             overrides):
+    """--expert-config FIELD=VALUE changes the expert's config after --expert and --put-down; the collector
+    gets only what differs from the default expert (none: the default, unchanged datasets) and the dataset
+    records the items as given."""
+    from foarjax.data import open_dataset
+    from foarjax.sim import rollout
+
+    seen = {}
+
+    def fake_collector(task, *, expert_overrides, **kwargs):
+        seen.update(overrides=expert_overrides)
+        return lambda keys: keyed_rollout(keys, t_max=4)
+
+    monkeypatch.setattr(rollout, "make_collector", fake_collector)
+    argv = ["--num", "2", "--no-render", "--expert", expert, "--put-down", put_down, "--out", str(tmp_path / "d"),
+            "--quiet"]
+    for item in items:
+        argv += ["--expert-config", item]
+    generate.generate_demos(demos.parse_args(argv).request)
+    assert seen["overrides"] == overrides
+    assert open_dataset(tmp_path / "d").meta["generator_config"]["expert_config"] == items
+
+
 def test_task_config_reaches_the_task_and_the_dataset(tmp_path, monkeypatch):
     """--task-config FIELD=VALUE changes the task's config (parsed as a Python literal) before the collector
     sees the task, and the dataset records the changed config, so training rebuilds the same state."""

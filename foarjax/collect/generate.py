@@ -38,7 +38,9 @@ class DemoRequest:
     measured on the board, or lowers it until the F/T feels the table (``ExpertConfig.put_down``).
     ``task_config``: ``"field=value"`` changes to the task's config (``foarjax.common.config.apply_overrides``,
     dotted for nested fields, e.g. ``"progress_blocks=(4, 5)"``); the dataset records the config, so training
-    and evaluation rebuild the same task."""
+    and evaluation rebuild the same task. ``expert_config``: ``"field=value"`` changes to the task expert's
+    ``ExpertConfig`` (e.g. ``"wipe_end=path"``), applied after ``expert`` and ``put_down``; the dataset records
+    them."""
     task: str = "wipe"
     num: int = 8
     out: Optional[str] = None
@@ -55,6 +57,7 @@ class DemoRequest:
     contact_noise_xy: float = 0.0
     put_down: str = "memory"
     task_config: tuple[str, ...] = ()
+    expert_config: tuple[str, ...] = ()
     progress: bool = True
 
     def checked(self) -> "DemoRequest":
@@ -80,9 +83,11 @@ class DemoRequest:
                              f"{self.expert} on {self.task}")
         if self.disturbance != "none" and self.task != "wipe_general":
             raise ValueError(f"--disturbance {self.disturbance} applies to wipe_general only, not {self.task}")
-        for item in self.task_config:
-            if "=" not in item:
-                raise ValueError(f"--task-config expects FIELD=VALUE, e.g. 'progress_blocks=(4, 5)'; got {item!r}")
+        for flag, items, example in (("--task-config", self.task_config, "progress_blocks=(4, 5)"),
+                                     ("--expert-config", self.expert_config, "wipe_end=path")):
+            for item in items:
+                if "=" not in item:
+                    raise ValueError(f"{flag} expects FIELD=VALUE, e.g. '{example}'; got {item!r}")
         if self.camera is not None and (len(self.camera) != 2 or min(self.camera) < 1):
             raise ValueError(f"camera must be (width, height) with positive integers, got {self.camera}")
         return dataclasses.replace(self, out=self.out or os.path.join("data", self.task),
@@ -189,6 +194,7 @@ def generate_demos(request: DemoRequest) -> dict:
 
     start = time.perf_counter()
     task = build_task(request)
+    overrides = expert_overrides(request)
     generator_config = {
         "command": "python -m foarjax.demos", "task": request.task, "num": request.num, "seed": request.seed,
         "batch": request.batch, "render": request.render, "disturbance": request.disturbance,
@@ -201,13 +207,11 @@ def generate_demos(request: DemoRequest) -> dict:
         generator_config["contact_noise_xy"] = request.contact_noise_xy
     if request.put_down != "memory":
         generator_config["put_down"] = request.put_down
+    if request.expert_config:
+        generator_config["expert_config"] = list(request.expert_config)
     with DatasetWriter(request.out, task=request.task, generator_config=generator_config,
                        overwrite=request.overwrite) as writer:
         steps = min(request.max_steps or task.cfg.episode_steps, task.cfg.episode_steps)
-        # the default expert runs with no overrides, so its datasets stay what they were before ``expert``
-        overrides = None if request.expert == "true" else {"grasp_knowledge": request.expert}
-        if request.put_down != "memory":
-            overrides["put_down"] = request.put_down
         rollout = make_collector(task, render=request.render, expert_overrides=overrides, steps=steps,
                                  steps_per_call=request.steps_per_call, contact_noise=request.contact_noise,
                                  contact_noise_xy=request.contact_noise_xy)
@@ -232,6 +236,26 @@ def generate_demos(request: DemoRequest) -> dict:
         "parts_s": {"setup": setup_s, "compile": run["compile_s"], "rollout": run["run_s"],
                     "write": run["write_s"] + close_s, "validate": validate_s},
     }
+
+
+def expert_overrides(request: "DemoRequest") -> dict | None:
+    """The changes to the task expert's default config that ``request`` asks for (``None``: the default
+    expert, whose datasets stay what they were before ``expert``); ValueError naming a bad field or value."""
+    from foarjax.common.config import apply_overrides
+    from foarjax.sim.experts import get_expert
+
+    overrides = {} if request.expert == "true" else {"grasp_knowledge": request.expert}
+    if request.put_down != "memory":
+        overrides["put_down"] = request.put_down
+    if request.expert_config:
+        default = get_expert(request.task).default_expert_config()
+        try:
+            cfg = apply_overrides(dataclasses.replace(default, **overrides), list(request.expert_config))
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"--expert-config: {err}") from None
+        overrides = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)
+                     if getattr(cfg, f.name) != getattr(default, f.name)}
+    return overrides or None
 
 
 def versions() -> dict:

@@ -6,10 +6,11 @@ put-down spot, lower, open, retreat, done. Each sub-phase has a goal; the comman
 it at a speed limit (position) and turn-rate limit (orientation), so demonstrations are smooth.
 
 The wipe ends as soon as no ink is left, or at the end of a pass that left at most ``redo_fraction`` of the
-ink or erased nothing. If new ink appears (``wipe_general``'s rewrite) while the eraser, still in hand, is
-being carried away, the expert goes back to the board (at its current pose) and wipes again: from above
-the board straight to the hover pose, from the put-down side through a lift above the board's plane. The
-put-down spot is kept clear of the board's current footprint (a moved board could overhang it).
+ink or erased nothing; with ``wipe_end="path"`` only at the end of a pass (the whole zigzag every pass).
+If new ink appears (``wipe_general``'s rewrite) while the eraser, still in hand, is being carried away, the
+expert goes back to the board (at its current pose) and wipes again: from above the board straight to the
+hover pose, from the put-down side through a lift above the board's plane. The put-down spot is kept
+clear of the board's current footprint (a moved board could overhang it).
 
 Per-episode variation (``init_expert``): grasp height top / middle / bottom / off-centre with jitter,
 gripper yaw jitter, free-space, approach and wiping speeds, press depth, row spacing, start side, waits and
@@ -72,6 +73,11 @@ class ExpertConfig:
     row_end_margin: float = 0.01  # the pad overshoots the ink area's ends by this much
     max_passes: int = 3
     redo_fraction: float = 0.02  # another pass while more than this fraction of the ink remains
+    # When the wipe may end. "ink": as soon as no ink is left, wherever the pad is on the zigzag, or at the end
+    # of a pass by the rules above (the last rows are wiped only where ink is left there). "path": only at the
+    # end of a pass: every pass covers the whole zigzag, so when to lift follows from where the pad is on the
+    # board, not from how much ink is left in the rows ahead
+    wipe_end: Literal["ink", "path"] = "ink"
     hover: float = 0.015
     close_wait: Vec2 = (3.0, 6.0)  # control steps
     place_jitter: float = 0.02
@@ -99,6 +105,8 @@ class ExpertConfig:
     def __post_init__(self):
         if self.put_down not in ("memory", "feel"):
             raise ValueError(f"ExpertConfig.put_down must be 'memory' or 'feel', got {self.put_down!r}")
+        if self.wipe_end not in ("ink", "path"):
+            raise ValueError(f"ExpertConfig.wipe_end must be 'ink' or 'path', got {self.wipe_end!r}")
 
 
 def default_expert_config() -> ExpertConfig:
@@ -358,7 +366,9 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     passes_done = jnp.floor(path_s / path_length)
     crossed = jnp.floor(es["path_s"] / path_length) < passes_done
     last_pass = passes_done - es["pass_base"] >= cfg.max_passes
-    wipe_done = (ink_count == 0) | (crossed & (~ink_left | ~pass_erased | last_pass))
+    wipe_done = crossed & (~ink_left | ~pass_erased | last_pass)
+    if cfg.wipe_end == "ink":
+        wipe_done = wipe_done | (ink_count == 0)
     path_s = jnp.where(wipe_done & crossed, passes_done * path_length, path_s)
     pass_erased = pass_erased & ~crossed
 
