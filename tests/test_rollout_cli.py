@@ -40,7 +40,10 @@ def test_cli_writes_metrics_video_and_plot(run_dir, tmp_path, capsys):
     reactive = result["eval_config"]["reactive"]
     assert reactive["inference_every"] == 4 and reactive["ensemble"]["mode"] == "new"
     assert reactive["ensemble"]["k"] == 0.01 and reactive["mode"] == "reactive"  # the rest stays the authors'
-    assert result["per_episode_diagnostics"] == {}  # peel has none; wipe reports grasp_height
+    # peel's: the grasp height (None: nothing grasped in 9 steps) and the stroke's seconds (none yet)
+    diagnostics = result["per_episode_diagnostics"]
+    assert set(diagnostics) == {"grasp_height", "peel_s", "light_s", "slow_s", "gouge_s", "off_line_s"}
+    assert diagnostics["grasp_height"] == [None] * 3 and diagnostics["gouge_s"] == [0.0] * 3
     for name in ("score", "asr_grasp", "asr_peel", "success", "ft_fault"):
         values = result["per_episode"][name]
         assert len(values) == 3 and all(np.isfinite(values)), name  # 2 batches, the padded 4th episode dropped

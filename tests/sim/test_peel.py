@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from foarjax.common.geometry import quat_to_matrix as quat_matrix
 from foarjax.sim.tasks import peel
 from expert_episode import expert_episode_fn, phase_and_progress
 
@@ -79,6 +80,25 @@ def test_random_updates_match_loop_reference():
         np.testing.assert_array_equal(gouged, ref_g)
 
 
+@pytest.mark.parametrize("s0, s1, lateral, force, part", [
+    (0.004, 0.005, 0.0, 5.0, "peel"), (0.004, 0.005, 0.0, 1.0, "light"), (0.004, 0.00405, 0.0, 5.0, "slow"),
+    (0.004, 0.005, 0.0, 12.0, "gouge"), (0.005, 0.005, 0.0, 12.0, "gouge"), (0.004, 0.005, 0.02, 12.0, "off_line"),
+    (0.004, 0.005, 0.02, 5.0, "off_line"), (0.004, 0.005, 0.0, 0.05, None), (0.06, 0.061, 0.0, 5.0, None)])
+def test_stroke_part_classifies_one_update(s0, s1, lateral, force, part):
+    """Off the top line first, then too hard, too light, too slow, else peeling; nothing while the blade does not
+    press the skin or its centre is past the strip's end (CFG: half length 0.05, band 2-10 N, 1 cm/s)."""
+    got = np.asarray(peel.stroke_part(jnp.float32(s0), jnp.float32(s1), jnp.float32(lateral), jnp.float32(force),
+                                      0.01, CFG))
+    want = np.zeros(len(peel.STROKE_PARTS), np.float32)
+    if part is not None:
+        want[peel.STROKE_PARTS.index(part)] = 1.0
+    np.testing.assert_array_equal(got, want)
+    # where it peels, peel_skin peels the swept cells (and nowhere else does it peel)
+    peeled, _ = peel.peel_skin(jnp.zeros(CFG.num_cells, bool), jnp.zeros(CFG.num_cells, bool), jnp.float32(s0),
+                               jnp.float32(s1), jnp.float32(lateral), jnp.float32(force), 0.01, CFG)
+    assert bool(np.any(peeled)) == (part == "peel")
+
+
 def test_axial_coordinates_match_numpy():
     rng = np.random.default_rng(1)
     point, origin = rng.normal(size=(5, 3)), rng.normal(size=3)
@@ -133,6 +153,23 @@ def test_expert_reaches_every_phase_and_succeeds(peel_run):
     assert 2.0 <= metrics["max_blade_force"] <= 18.0
     # the peeler is back in its rack, the arm let go
     assert bool(state.task["in_rack"][0]) and not bool(state.info["grasp_active"][0])
+
+
+def test_episode_diagnostics_of_the_expert(peel_run):
+    """The expert's clean stroke: time peeling, none gouging; its grasp height is one of the three heights."""
+    task, state, _, _, _ = peel_run
+    diag = jax.device_get(jax.vmap(task.episode_diagnostics)(state))
+    assert set(diag) == {"grasp_height", *(f"{p}_s" for p in peel.STROKE_PARTS)}
+    assert diag["peel_s"][0] > 0.5 and diag["gouge_s"][0] == 0.0
+    total = sum(float(diag[f"{p}_s"][0]) for p in peel.STROKE_PARTS)
+    assert total <= STEPS * 0.1 + 1e-6
+    # TCP above the blade's bottom: top 0.114, middle 0.089, bottom 0.064 (the grasp heights' 4 mm jitter)
+    height = float(diag["grasp_height"][0])
+    assert min(abs(height - h) for h in (0.114, 0.089, 0.064)) < 0.006, height
+    # the expert's own knowledge of the grasp agrees: the blade's bottom in the gripper frame from the weld
+    bottom = np.asarray(state.info["grasp_pos"][0]) + np.asarray(quat_matrix(state.info["grasp_quat"][0])) @ \
+        np.asarray(peel.blade_bottom_in_tool(task.cfg))
+    np.testing.assert_allclose(height, -task.robot_cfg.tcp_depth - bottom[2], atol=1e-6)
 
 
 def test_paint_shows_peeled_and_gouged_cells(peel_run):

@@ -351,6 +351,11 @@ class Task:
         """Task metrics of ``state`` (dict of () arrays): score, success flags, progress."""
         return self.task_metrics(state)
 
+    def tcp_height_above(self, point_in_tool, grasp_pos: jnp.ndarray, grasp_rot: jnp.ndarray) -> jnp.ndarray:
+        """() m: the TCP (fingertip centre) above ``point_in_tool`` (3,) (the tool's frame) along the gripper's
+        z axis, for the gripper->tool pose ``grasp_pos`` (3,) m, ``grasp_rot`` (3, 3) in the gripper frame."""
+        return -self.robot_cfg.tcp_depth - (grasp_pos + grasp_rot @ jnp.asarray(point_in_tool))[2]
+
     def episode_diagnostics(self, state: State) -> dict:
         """Per-episode quantities that explain the metrics but are not scores (dict of () float32 arrays,
         NaN where undefined); none by default. Evaluation reports them per episode, not aggregated."""

@@ -22,7 +22,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from foarjax.common.geometry import matrix_to_rotation_6d, yaw_quat
+from foarjax.common.geometry import matrix_to_rotation_6d, quat_to_matrix, yaw_quat
 from foarjax.common.sampling import uniform
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.ft_sensor import FTSensorConfig
@@ -81,6 +81,28 @@ def peel_skin(peeled: jnp.ndarray, gouged: jnp.ndarray, blade_along_prev: jnp.nd
     gouged = gouged | (swept & (normal_force > cfg.force_max))
     peeled = peeled | (swept & moving & in_band & ~gouged)
     return peeled, gouged
+
+
+# what the blade does while it touches the skin over the strip, one class per progress update
+# (``stroke_part``); the episode's seconds in each are its ``<name>_s`` diagnostics
+STROKE_PARTS = ("peel", "light", "slow", "gouge", "off_line")
+
+
+def stroke_part(blade_along_prev: jnp.ndarray, blade_along: jnp.ndarray, blade_lateral: jnp.ndarray,
+                normal_force: jnp.ndarray, dt: float, cfg: PeelProgressConfig, touch: float = 0.1) -> jnp.ndarray:
+    """(len(STROKE_PARTS),) float32 one-hot of what one progress update (arguments as ``peel_skin``) does while
+    the blade presses the skin (normal force above ``touch`` N) with its centre over the strip (all zeros
+    otherwise): ``off_line`` (farther than ``max_lateral`` from the top line), else ``gouge`` (above
+    ``force_max``), ``light`` (below ``force_min``: sliding over), ``slow`` (in the band, slower than
+    ``min_speed``) or ``peel`` (in the band and moving: the cells it sweeps peel unless gouged)."""
+    touching = (normal_force > touch) & (jnp.abs(blade_along) <= cfg.cucumber_half_length)
+    moving = jnp.abs(blade_along - blade_along_prev) >= cfg.min_speed * dt
+    off_line = blade_lateral > cfg.max_lateral
+    gouge = ~off_line & (normal_force > cfg.force_max)
+    light = ~off_line & (normal_force < cfg.force_min)
+    in_band = ~off_line & ~gouge & ~light
+    parts = jnp.stack([in_band & moving, light, in_band & ~moving, gouge, off_line])
+    return (parts & touching).astype(jnp.float32)
 
 
 def peeled_fraction(peeled: jnp.ndarray, gouged: jnp.ndarray) -> jnp.ndarray:
@@ -212,7 +234,7 @@ class PeelTask(Task):
             "peeled": jnp.zeros((n,), bool), "gouged": jnp.zeros((n,), bool),
             "blade_along": jnp.zeros(()), "has_previous": jnp.zeros((), bool),
             "in_rack": jnp.ones((), bool), "grasped_once": jnp.zeros((), bool), "placed": jnp.zeros((), bool),
-            "max_blade_force": jnp.zeros(()),
+            "max_blade_force": jnp.zeros(()), "stroke_s": jnp.zeros((len(STROKE_PARTS),)),
             "colour_scale": 1.0 + c.colour_jitter * jax.random.uniform(keys[6], (3, 3), minval=-1.0, maxval=1.0),
         }
         home_rot = jnp.asarray(TCP_IN_GRIPPER, jnp.float32)
@@ -250,8 +272,9 @@ class PeelTask(Task):
         previous = jnp.where(task_state["has_previous"], task_state["blade_along"], along)
         peeled, gouged = peel_skin(task_state["peeled"], task_state["gouged"], previous, along, lateral, force,
                                    0.01, self.cfg.progress)
+        stroke_s = task_state["stroke_s"] + 0.01 * stroke_part(previous, along, lateral, force, 0.01, self.cfg.progress)
         return dict(task_state, peeled=peeled, gouged=gouged, blade_along=along, has_previous=jnp.ones((), bool),
-                    max_blade_force=jnp.maximum(task_state["max_blade_force"], force))
+                    max_blade_force=jnp.maximum(task_state["max_blade_force"], force), stroke_s=stroke_s)
 
     def step(self, state: State, action: jnp.ndarray) -> State:
         state = super().step(state, action)
@@ -279,6 +302,19 @@ class PeelTask(Task):
                 "placed": placed.astype(jnp.float32),
                 "success": (grasped & placed & (fraction >= c.success_fraction)).astype(jnp.float32),
                 "max_blade_force": task_state["max_blade_force"].astype(jnp.float32)}
+
+    def episode_diagnostics(self, state: State) -> dict:
+        """``grasp_height`` (m): the TCP above the blade's bottom face for the last grasp that closed (the experts
+        grasp at about 0.114 top, 0.089 middle, 0.064 bottom; NaN if none closed), which sets how deep a target
+        must go for the blade to press the skin; and ``<part>_s`` (s) for each of ``STROKE_PARTS``: the
+        episode's time in it while the blade presses the skin over the strip (``stroke_part``)."""
+        height = self.tcp_height_above(blade_bottom_in_tool(self.cfg), state.info["grasp_pos"],
+                                       quat_to_matrix(state.info["grasp_quat"]))
+        closed = jnp.any(state.info["grasp_pos"] != 0.0)
+        out = {"grasp_height": jnp.where(closed, height, jnp.nan).astype(jnp.float32)}
+        for i, name in enumerate(STROKE_PARTS):
+            out[f"{name}_s"] = state.task["stroke_s"][i].astype(jnp.float32)
+        return out
 
     def paint(self, state, hit_points_world, geom_ids, base_rgb):
         c = self.cfg

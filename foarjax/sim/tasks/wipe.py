@@ -319,8 +319,7 @@ class WipeTask(Task):
     def tcp_height_above_pad(self, grasp_pos: jnp.ndarray, grasp_rot: jnp.ndarray) -> jnp.ndarray:
         """() m: the TCP (fingertip centre) above the pad's bottom face along the gripper's z axis, for the
         gripper->eraser pose ``grasp_pos`` (3,) m, ``grasp_rot`` (3, 3) in the gripper frame."""
-        pad_bottom = grasp_pos + grasp_rot @ jnp.array([0.0, 0.0, -self.cfg.pad_half_size[2]])
-        return -self.robot_cfg.tcp_depth - pad_bottom[2]
+        return self.tcp_height_above(jnp.array([0.0, 0.0, -self.cfg.pad_half_size[2]]), grasp_pos, grasp_rot)
 
     def coarse_progress(self, state: State) -> jnp.ndarray:
         """(bx * by,) for ``progress_blocks`` (bx, by) (default 4 x 2 of the 16 x 10 ink cells): each block's
