@@ -1,6 +1,7 @@
 """Where a `wipe` policy's episodes go wrong, step by step: where its protective stops trip (before the grasp,
 on the board, or putting the eraser down on the table), how far below the TCP the target was as they tripped,
-and how its wiping covers the expert's rows, against the demonstrations it learned from.
+how its wiping covers the expert's rows, and where the TCP was when it first commanded the fingers closed,
+against the demonstrations it learned from.
 
     python experiments/wipe_anatomy.py --ckpt runs/wipe-foar-state-ft --data data/wipe-state-ft \
         --episodes 64 --reactive off --out anatomy.json
@@ -10,6 +11,10 @@ evaluation code). Contact steps are control steps whose tared wrist force exceed
 TCP over the board's footprint; their TCP positions, in the board's frame, are binned into the expert's rows
 (``rows`` rows ``row_spacing`` apart across the board: y < -s/2, |y| <= s/2, y > s/2 for three). The
 demonstrations are measured the same way (their state's TCP and board pose, their F/T less its first sample).
+The close: the first control step whose commanded width is below the handle's width; the TCP's height
+above the table then (the eraser rests on it, so that is its height above the pad's bottom), the commanded
+target's height, and how far the TCP still descends in the next second (``close_moments``), for the
+episodes that lifted the eraser and those that did not.
 Prints markdown tables and writes everything as JSON (atomically).
 """
 
@@ -66,6 +71,32 @@ def row_shares(y: np.ndarray, contact: np.ndarray, rows: int, spacing: float) ->
     return np.where(total > 0, counts / np.maximum(total, 1), np.nan)
 
 
+def close_moments(width: np.ndarray, tcp_z: np.ndarray, target_z: np.ndarray | None, handle_width: float,
+                  window: int = 10) -> dict:
+    """Per episode, at the first step whose commanded ``width`` (E, T) is below ``handle_width`` (m): ``step``
+    (-1 if it never closes), ``tcp_z`` and ``target_z`` (m, NaN without a close or without targets) and
+    ``descent`` (m): how far the TCP (``tcp_z`` (E, T)) goes below its height then within ``window`` steps."""
+    closing = np.asarray(width) < handle_width
+    closed = closing.any(axis=1)
+    step = np.where(closed, np.argmax(closing, axis=1), -1)
+    rows = np.arange(closing.shape[0])
+    at = np.maximum(step, 0)
+    z = np.asarray(tcp_z, np.float64)
+    ahead = np.stack([z[rows, np.minimum(at + k, z.shape[1] - 1)] for k in range(window + 1)], axis=1)
+    nan = np.full(closing.shape[0], np.nan)
+    return {"step": step, "tcp_z": np.where(closed, z[rows, at], nan),
+            "target_z": nan if target_z is None else np.where(closed, np.asarray(target_z)[rows, at], nan),
+            "descent": np.where(closed, z[rows, at] - np.nanmin(ahead, axis=1), nan)}
+
+
+def close_summary(moments: dict, select: np.ndarray) -> dict:
+    """Episodes, and the medians (mm) of ``close_moments`` over the selected episodes that closed."""
+    sel = np.asarray(select) & (moments["step"] >= 0)
+    med = lambda key: float(np.nanmedian(moments[key][sel]) * 1e3) if sel.any() and np.isfinite(moments[key][sel]).any() else None
+    return {"episodes": int(sel.sum()), "tcp_mm": med("tcp_z"), "target_mm": med("target_z"),
+            "descent_mm": med("descent")}
+
+
 def contact_extent(x: np.ndarray, contact: np.ndarray, low: float = 5, high: float = 95) -> tuple[float, float]:
     """(low, high) percentiles (mm) of the board-frame ``x`` over all contact steps (the strokes' reach)."""
     values = x[contact] * 1e3
@@ -110,8 +141,25 @@ def demo_tracks(dataset, layout, rot6d_to_matrix) -> tuple[np.ndarray, np.ndarra
     return xyz, force
 
 
+def demo_widths(dataset, layout) -> tuple[np.ndarray, np.ndarray]:
+    """The demonstrations' commanded width (E, T_max) and TCP height (E, T_max), padded with the last step."""
+    from foarjax.data.augment import state_part
+
+    ends = np.asarray(dataset["episode_ends"])
+    starts = np.concatenate([[0], ends[:-1]])
+    width_all = np.asarray(dataset["action"])[:, 9]
+    z_all = state_part(np.asarray(dataset["state"]), layout, "tcp_pos")[:, 2]
+    t_max = int((ends - starts).max())
+    pick = np.minimum(starts[:, None] + np.arange(t_max), ends[:, None] - 1)
+    return width_all[pick], z_all[pick]
+
+
 def _num(value) -> str:
     return "–" if value is None else f"{value:.3f}"
+
+
+def _mm(value) -> str:
+    return "–" if value is None else f"{value:.1f}"
 
 
 def format_tables(result: dict) -> str:
@@ -131,6 +179,12 @@ def format_tables(result: dict) -> str:
             shares = " / ".join(f"{v:.2f}" for v in r["row_share_median"]) if r["row_share_median"] else "–"
             lines.append(f"| {who} | {r['episodes_in_contact']} of {r['episodes']} | {r['contact_steps_median']:.0f} | "
                          f"{shares} | {r['x_mm_p5_p95'][0]:.0f} to {r['x_mm_p5_p95'][1]:.0f} |")
+    if result.get("close"):
+        lines += ["", "| first close command | episodes | TCP above the table (mm), median | target (mm) | "
+                  "TCP descent in the next second (mm) |", "|---|---|---|---|---|"]
+        for who, row in result["close"].items():
+            lines.append(f"| {who} | {row['episodes']} | {_mm(row['tcp_mm'])} | {_mm(row['target_mm'])} | "
+                         f"{_mm(row['descent_mm'])} |")
     low = result["last_row"]
     lines += ["", f"episodes whose last row holds < 10 % of their contact steps: {low['episodes']} "
               f"(erased {_num(low['erased_fraction_mean'])}), the others: {low['others']} (erased {_num(low['others_erased_mean'])})"]
@@ -216,11 +270,17 @@ def main(argv=None) -> int:
               "stops": stops, "policy": policy,
               "last_row": {"episodes": int(few.sum()), "erased_fraction_mean": float(erased[few].mean()) if few.any() else None,
                            "others": int(rest.sum()), "others_erased_mean": float(erased[rest].mean()) if rest.any() else None}}
+    moments = close_moments(np.asarray(traj["action"])[..., 9], tcp_z, target_z, task.handle_width)
+    result["close"] = {"policy, lifted": close_summary(moments, lifted),
+                       "policy, not lifted": close_summary(moments, ~lifted)}
     if args.data:
         dataset = open_dataset(args.data, expected_task="wipe")
         demo_xyz, demo_force = demo_tracks(dataset, layout, rotation_6d_to_matrix)
         result["demos"] = summarize(demo_xyz, demo_force, args, half, rows, spacing)
         result["meta"]["data"] = args.data
+        width, z = demo_widths(dataset, layout)
+        result["close"]["demos"] = close_summary(close_moments(width, z, None, task.handle_width),
+                                                 np.ones(len(width), bool))
     print(format_tables(result))
     write_json_atomic(args.out, result)
     return 0

@@ -83,7 +83,37 @@ def test_demo_tracks_tare_pad_and_pick_each_steps_newest_sample():
     np.testing.assert_allclose(force[1, :2], [3.0, 13.0], atol=1e-5)
 
 
+def test_demo_widths_pad_each_episode_with_its_last_step():
+    layout = (("tcp_pos", 3), ("object_pos", 3))
+    state = np.zeros((5, 6), np.float32)
+    state[:, 2] = [0.1, 0.2, 0.3, 0.4, 0.5]
+    action = np.zeros((5, 10), np.float32)
+    action[:, 9] = [0.08, 0.0, 0.08, 0.08, 0.0]
+    width, z = anatomy.demo_widths({"state": state, "action": action, "episode_ends": np.array([2, 5])}, layout)
+    np.testing.assert_allclose(width, [[0.08, 0.0, 0.0], [0.08, 0.08, 0.0]])
+    np.testing.assert_allclose(z, [[0.1, 0.2, 0.2], [0.3, 0.4, 0.5]], atol=1e-7)
+
+
 def test_missing_checkpoint_is_one_clear_line(tmp_path, capsys):
     code = anatomy.main(["--ckpt", str(tmp_path / "nothing"), "--episodes", "2", "--out", str(tmp_path / "a.json")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and err[0].startswith("error:") and "nothing" in err[0]
+
+
+def test_close_moments_find_the_first_close_and_the_descent_after_it():
+    # episode 0 closes at step 2 while still coming down 3 mm a step; episode 1 closes at rest; 2 never closes
+    width = np.array([[0.08, 0.08, 0.0, 0.0, 0.0, 0.0], [0.08, 0.08, 0.08, 0.08, 0.0, 0.0], [0.08] * 6])
+    tcp_z = np.array([[0.100, 0.097, 0.094, 0.091, 0.088, 0.090], [0.07] * 6, [0.2] * 6])
+    target_z = tcp_z - 0.01
+    got = anatomy.close_moments(width, tcp_z, target_z, handle_width=0.03, window=2)
+    np.testing.assert_array_equal(got["step"], [2, 4, -1])
+    np.testing.assert_allclose(got["tcp_z"][:2], [0.094, 0.07])
+    np.testing.assert_allclose(got["target_z"][:2], [0.084, 0.06])
+    np.testing.assert_allclose(got["descent"][:2], [0.006, 0.0], atol=1e-12)  # steps 2..4: 0.094 -> 0.088
+    assert np.isnan(got["tcp_z"][2]) and np.isnan(got["descent"][2])
+    summary = anatomy.close_summary(got, np.array([True, True, True]))
+    assert summary["episodes"] == 2 and summary["tcp_mm"] == pytest.approx(82.0)
+    assert summary["descent_mm"] == pytest.approx(3.0)
+    # without targets (the demonstrations) the target is NaN and its median None
+    assert anatomy.close_summary(anatomy.close_moments(width, tcp_z, None, 0.03), np.ones(3, bool))[
+        "target_mm"] is None
