@@ -33,6 +33,7 @@ HEIGHT_BINS = (("bottom", 0.0, 0.047), ("middle", 0.047, 0.061), ("top", 0.061, 
 PEEL_OUTCOMES = ("no_grasp", "no_stroke", "nothing_peeled", "peeled_some", "peeled_half")
 PEEL_HEIGHT_BINS = (("bottom", 0.0, 0.0765), ("middle", 0.0765, 0.1015), ("top", 0.1015, np.inf))
 TASKS = ("wipe", "wipe_general", "peel")
+STROKE_PARTS = ("peel", "light", "slow", "gouge", "off_line")  # foarjax.sim.tasks.peel.STROKE_PARTS
 
 
 def outcome_classes(per_episode: dict) -> np.ndarray:
@@ -65,9 +66,11 @@ def _heights(diagnostics: dict) -> np.ndarray:
 
 
 def stroke_seconds(diagnostics: dict) -> dict:
-    """{part: (E,) seconds} of a peel evaluation's ``<part>_s`` diagnostics, in their order."""
-    return {k[:-2]: np.array([0.0 if v is None else v for v in values], np.float64)
-            for k, values in diagnostics.items() if k.endswith("_s")}
+    """{part: (E,) seconds} of a peel evaluation's ``<part>_s`` diagnostics: STROKE_PARTS' first, in their
+    order (metrics.json may hold them sorted), then any others."""
+    names = [k[:-2] for k in diagnostics if k.endswith("_s")]
+    names = [p for p in STROKE_PARTS if p in names] + [p for p in names if p not in STROKE_PARTS]
+    return {p: np.array([0.0 if v is None else v for v in diagnostics[p + "_s"]], np.float64) for p in names}
 
 
 def peel_outcome_classes(per_episode: dict, parts: dict) -> np.ndarray:

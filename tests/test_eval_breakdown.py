@@ -49,10 +49,10 @@ def test_other_tasks_and_missing_fields_are_rejected(tmp_path, capsys):
 PEEL_EPISODE = {"asr_grasp": [0, 1, 1, 1, 1, 1], "peeled_fraction": [0.0, 0.0, 0.0, 0.2, 0.7, 0.0],
                 "gouged_fraction": [0.0, 0.0, 0.5, 0.1, 0.0, 0.6], "score": [0.0, 0.0, 0.0, 0.23, 0.81, 0.0],
                 "max_blade_force": [0.0, 1.0, 30.0, 12.0, 9.0, 40.0]}
-PEEL_DIAGNOSTICS = {"grasp_height": [None, 0.088, 0.065, 0.090, 0.113, 0.116],
-                    "peel_s": [0.0, 0.0, 0.0, 0.8, 2.0, 0.0], "light_s": [0.0, 0.05, 0.3, 0.2, 0.1, 0.0],
-                    "slow_s": [0.0, 0.0, 0.0, 0.1, 0.0, 0.0], "gouge_s": [0.0, 0.0, 1.0, 0.3, 0.0, 1.5],
-                    "off_line_s": [0.0, 0.0, 0.2, 0.0, 0.0, 0.1]}
+# sorted keys, as metrics.json may hold them; the tables list the parts in STROKE_PARTS' order
+PEEL_DIAGNOSTICS = {"gouge_s": [0.0, 0.0, 1.0, 0.3, 0.0, 1.5], "grasp_height": [None, 0.088, 0.065, 0.090, 0.113, 0.116],
+                    "light_s": [0.0, 0.05, 0.3, 0.2, 0.1, 0.0], "off_line_s": [0.0, 0.0, 0.2, 0.0, 0.0, 0.1],
+                    "peel_s": [0.0, 0.0, 0.0, 0.8, 2.0, 0.0], "slow_s": [0.0, 0.0, 0.0, 0.1, 0.0, 0.0]}
 
 
 def test_peel_outcomes_stroke_seconds_and_height_bins(tmp_path, capsys):
@@ -74,3 +74,9 @@ def test_peel_outcomes_stroke_seconds_and_height_bins(tmp_path, capsys):
     assert rows["middle"]["seconds"]["peel"] == pytest.approx(0.4)
     text = capsys.readouterr().out
     assert "| nothing_peeled | 2 | 0.000 | 0.550 | 0.000 | 35.0 N | 0.00 | 0.15 | 0.00 | 1.25 | 0.15 |" in text
+
+
+def test_the_stroke_parts_are_the_tasks():
+    from foarjax.sim.tasks.peel import STROKE_PARTS
+
+    assert eval_breakdown.STROKE_PARTS == STROKE_PARTS
