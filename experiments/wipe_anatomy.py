@@ -89,12 +89,37 @@ def close_moments(width: np.ndarray, tcp_z: np.ndarray, target_z: np.ndarray | N
             "descent": np.where(closed, z[rows, at] - np.nanmin(ahead, axis=1), nan)}
 
 
+def reach_at_close(step: np.ndarray, tcp_pos: np.ndarray, tcp_rot: np.ndarray, tool_pos: np.ndarray,
+                   tool_rot: np.ndarray) -> dict:
+    """Where the fingers were on the handle at the first close (``step`` (E,), -1: none, NaN results): the TCP's
+    offset from the tool's reset origin in the tool's frame, ``along`` its x (the handle's length) and
+    ``across`` its y (m), and ``yaw_error`` (deg, 0-90): the angle between the fingers' axis (the TCP frame's
+    y, from ``tcp_rot`` (E, T, 3, 3)) and the handle's across axis, both projected on the table.
+    ``tcp_pos`` (E, T, 3); ``tool_pos`` (E, 3), ``tool_rot`` (E, 3, 3) the tool's pose at reset."""
+    rows, at = np.arange(len(step)), np.maximum(step, 0)
+    local = np.einsum("eji,ej->ei", tool_rot, tcp_pos[rows, at] - tool_pos)
+    fingers, across = tcp_rot[rows, at][:, :2, 1], tool_rot[:, :2, 1]
+    cos = np.abs(np.sum(fingers * across, -1)) / np.maximum(
+        np.linalg.norm(fingers, axis=-1) * np.linalg.norm(across, axis=-1), 1e-12)
+    closed = step >= 0
+    nan = np.full(len(step), np.nan)
+    return {"along": np.where(closed, local[:, 0], nan), "across": np.where(closed, local[:, 1], nan),
+            "yaw_error": np.where(closed, np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))), nan)}
+
+
 def close_summary(moments: dict, select: np.ndarray) -> dict:
-    """Episodes, and the medians (mm) of ``close_moments`` over the selected episodes that closed."""
+    """Episodes, and the medians of ``close_moments`` (mm) and of ``reach_at_close`` (|along|, |across| mm,
+    yaw error deg) where ``moments`` holds them, over the selected episodes that closed."""
     sel = np.asarray(select) & (moments["step"] >= 0)
-    med = lambda key: float(np.nanmedian(moments[key][sel]) * 1e3) if sel.any() and np.isfinite(moments[key][sel]).any() else None
+
+    def med(key, scale=1e3, fold=False):
+        if key not in moments or not sel.any() or not np.isfinite(moments[key][sel]).any():
+            return None
+        values = np.abs(moments[key][sel]) if fold else moments[key][sel]
+        return float(np.nanmedian(values) * scale)
     return {"episodes": int(sel.sum()), "tcp_mm": med("tcp_z"), "target_mm": med("target_z"),
-            "descent_mm": med("descent")}
+            "descent_mm": med("descent"), "along_mm": med("along", fold=True),
+            "across_mm": med("across", fold=True), "yaw_error_deg": med("yaw_error", 1.0)}
 
 
 def contact_extent(x: np.ndarray, contact: np.ndarray, low: float = 5, high: float = 95) -> tuple[float, float]:
@@ -180,11 +205,13 @@ def format_tables(result: dict) -> str:
             lines.append(f"| {who} | {r['episodes_in_contact']} of {r['episodes']} | {r['contact_steps_median']:.0f} | "
                          f"{shares} | {r['x_mm_p5_p95'][0]:.0f} to {r['x_mm_p5_p95'][1]:.0f} |")
     if result.get("close"):
-        lines += ["", "| first close command | episodes | TCP above the table (mm), median | target (mm) | "
-                  "TCP descent in the next second (mm) |", "|---|---|---|---|---|"]
+        lines += ["", "| first close command, medians | episodes | TCP above the table (mm) | target (mm) | "
+                  "TCP descent in the next second (mm) | TCP off the tool's origin: along / across the handle (mm) | "
+                  "fingers' yaw error (deg) |", "|---|---|---|---|---|---|---|"]
         for who, row in result["close"].items():
             lines.append(f"| {who} | {row['episodes']} | {_mm(row['tcp_mm'])} | {_mm(row['target_mm'])} | "
-                         f"{_mm(row['descent_mm'])} |")
+                         f"{_mm(row.get('descent_mm'))} | {_mm(row.get('along_mm'))} / {_mm(row.get('across_mm'))} | "
+                         f"{_mm(row.get('yaw_error_deg'))} |")
     low = result["last_row"]
     lines += ["", f"episodes whose last row holds < 10 % of their contact steps: {low['episodes']} "
               f"(erased {_num(low['erased_fraction_mean'])}), the others: {low['others']} (erased {_num(low['others_erased_mean'])})"]
@@ -271,6 +298,10 @@ def main(argv=None) -> int:
               "last_row": {"episodes": int(few.sum()), "erased_fraction_mean": float(erased[few].mean()) if few.any() else None,
                            "others": int(rest.sum()), "others_erased_mean": float(erased[rest].mean()) if rest.any() else None}}
     moments = close_moments(np.asarray(traj["action"])[..., 9], tcp_z, target_z, task.handle_width)
+    tool_rot = np.asarray(rotation_6d_to_matrix(state_part(raw, layout, "tool_rot6d_at_reset")))
+    target_rot = np.asarray(rotation_6d_to_matrix(np.asarray(traj["action"])[..., 3:9]))
+    moments.update(reach_at_close(moments["step"], np.asarray(traj["tcp_pos"]), target_rot,
+                                  state_part(raw, layout, "tool_pos_at_reset"), tool_rot))
     result["close"] = {"policy, lifted": close_summary(moments, lifted),
                        "policy, not lifted": close_summary(moments, ~lifted)}
     if args.data:

@@ -117,3 +117,19 @@ def test_close_moments_find_the_first_close_and_the_descent_after_it():
     # without targets (the demonstrations) the target is NaN and its median None
     assert anatomy.close_summary(anatomy.close_moments(width, tcp_z, None, 0.03), np.ones(3, bool))[
         "target_mm"] is None
+
+
+@pytest.mark.parametrize("finger_yaw_deg, want_deg", [(40.0, 10.0), (220.0, 10.0), (30.0 - 80.0, 80.0)])
+def test_reach_at_close_in_the_tool_frame(finger_yaw_deg, want_deg):
+    tool_rot = _rot_z(np.radians(30.0))[None]
+    tool_pos = np.array([[0.5, 0.1, 0.0]])
+    tcp = tool_pos[0] + tool_rot[0] @ np.array([0.01, -0.005, 0.07])
+    tcp_pos = np.stack([np.zeros(3), tcp])[None]                   # (1, 2, 3): the close at step 1
+    # the TCP frame points down (rotation by pi about x), turned about world z so its y axis is the fingers'
+    down = np.diag([1.0, -1.0, -1.0])
+    tcp_rot = np.stack([np.eye(3), _rot_z(np.radians(finger_yaw_deg - 90.0)) @ _rot_z(np.radians(90.0)) @ down])[None]
+    got = anatomy.reach_at_close(np.array([1]), tcp_pos, tcp_rot, tool_pos, tool_rot)
+    np.testing.assert_allclose([got["along"][0], got["across"][0]], [0.01, -0.005], atol=1e-12)
+    np.testing.assert_allclose(got["yaw_error"][0], want_deg, atol=1e-6)
+    none = anatomy.reach_at_close(np.array([-1]), tcp_pos, tcp_rot, tool_pos, tool_rot)
+    assert np.isnan(none["along"][0]) and np.isnan(none["yaw_error"][0])
