@@ -56,6 +56,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="perturb the executed target sideways (world x and y, each) during contact work by "
                              "this std (mm), recording the expert's own actions: the demos show it bringing the "
                              "pad back onto its path (default 0: none)")
+    parser.add_argument("--approach-noise-xy-mm", type=float, default=0.0, metavar="MM",
+                        help="perturb the executed target sideways (world x and y, each) during approach and grasp by "
+                             "this std (mm), recording the expert's own actions: the demos show it bringing the "
+                             "gripper back onto its way to the handle (default 0: none)")
     parser.add_argument("--put-down", default="memory", choices=PUT_DOWNS,
                         help="wipe with --expert ft: how the expert puts the eraser down: memory (at the height "
                              "corrected by the grasp error it measured on the board; default) or feel (it lowers "
@@ -88,7 +92,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             task=args.task, num=args.num, out=args.out, seed=args.seed, batch=args.batch, render=not args.no_render,
             disturbance=args.disturbance, expert=args.expert, max_steps=args.max_steps, camera=camera,
             contact_noise=args.contact_noise_mm / 1000.0,
-            contact_noise_xy=args.contact_noise_xy_mm / 1000.0, put_down=args.put_down,
+            contact_noise_xy=args.contact_noise_xy_mm / 1000.0,
+            approach_noise_xy=args.approach_noise_xy_mm / 1000.0, put_down=args.put_down,
             task_config=tuple(args.task_config), expert_config=tuple(args.expert_config),
             overwrite=args.overwrite, steps_per_call=args.steps_per_call, progress=not args.quiet).checked()
     except ValueError as err:

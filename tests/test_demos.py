@@ -152,38 +152,43 @@ def test_tiny_end_to_end_run_is_valid_and_bit_identical(tmp_path, capsys, monkey
     assert not os.path.exists(tmp_path / "b" / "preview")
 
 
-@pytest.mark.parametrize("expert, overrides, noise_mm, put_down, xy_mm", [
-    ("true", None, 0.0, "memory", 0.0), ("ft", {"grasp_knowledge": "ft"}, 0.0, "memory", 0.0),
-    ("ft", {"grasp_knowledge": "ft"}, 2.0, "memory", 0.0),
-    ("ft", {"grasp_knowledge": "ft", "put_down": "feel"}, 0.0, "feel", 0.0),
-    ("ft", {"grasp_knowledge": "ft"}, 2.0, "memory", 3.0)])
+@pytest.mark.parametrize("expert, overrides, noise_mm, put_down, xy_mm, approach_mm", [
+    ("true", None, 0.0, "memory", 0.0, 0.0), ("ft", {"grasp_knowledge": "ft"}, 0.0, "memory", 0.0, 0.0),
+    ("ft", {"grasp_knowledge": "ft"}, 2.0, "memory", 0.0, 0.0),
+    ("ft", {"grasp_knowledge": "ft", "put_down": "feel"}, 0.0, "feel", 0.0, 0.0),
+    ("ft", {"grasp_knowledge": "ft"}, 2.0, "memory", 3.0, 0.0),
+    ("ft", {"grasp_knowledge": "ft"}, 2.0, "memory", 0.0, 4.0)])
 def test_expert_choice_reaches_the_collector_and_the_dataset(tmp_path, monkeypatch, expert, overrides, noise_mm,
-                                                             put_down, xy_mm):
+                                                             put_down, xy_mm, approach_mm):
     """--expert picks the scripted expert's grasp_knowledge (the default runs it without overrides, so older
     datasets regenerate unchanged) and is written into the dataset's generator config; --contact-noise-mm
-    reaches the collector in metres and is recorded only when set; so is --put-down feel."""
+    reaches the collector in metres and is recorded only when set; so are --put-down feel, the sideways
+    --contact-noise-xy-mm and --approach-noise-xy-mm."""
     from foarjax.data import open_dataset
     from foarjax.sim import rollout
 
     seen = {}
 
-    def fake_collector(task, *, render, expert_overrides, steps, steps_per_call, contact_noise, contact_noise_xy):
-        seen.update(render=render, overrides=expert_overrides, contact_noise=contact_noise, xy=contact_noise_xy)
+    def fake_collector(task, *, render, expert_overrides, steps, steps_per_call, contact_noise, contact_noise_xy,
+                       approach_noise_xy):
+        seen.update(render=render, overrides=expert_overrides, contact_noise=contact_noise, xy=contact_noise_xy,
+                    approach=approach_noise_xy)
         return lambda keys: keyed_rollout(keys, t_max=4)
 
     monkeypatch.setattr(rollout, "make_collector", fake_collector)
     args = demos.parse_args(["--num", "2", "--no-render", "--expert", expert, "--out", str(tmp_path / "d"), "--quiet",
                              "--contact-noise-mm", str(noise_mm), "--put-down", put_down,
-                             "--contact-noise-xy-mm", str(xy_mm)])
+                             "--contact-noise-xy-mm", str(xy_mm), "--approach-noise-xy-mm", str(approach_mm)])
     summary = generate.generate_demos(args.request)
     assert seen == {"render": False, "overrides": overrides, "contact_noise": pytest.approx(noise_mm / 1000),
-                    "xy": pytest.approx(xy_mm / 1000)}
+                    "xy": pytest.approx(xy_mm / 1000), "approach": pytest.approx(approach_mm / 1000)}
     assert summary["expert"] == expert
     config = open_dataset(tmp_path / "d").meta["generator_config"]
     assert config["expert"] == expert
     assert config.get("contact_noise") == (pytest.approx(noise_mm / 1000) if noise_mm else None)
     assert config.get("put_down") == (None if put_down == "memory" else put_down)
     assert config.get("contact_noise_xy") == (pytest.approx(xy_mm / 1000) if xy_mm else None)
+    assert config.get("approach_noise_xy") == (pytest.approx(approach_mm / 1000) if approach_mm else None)
 
 
 def test_unknown_expert_is_one_clear_error(capsys):

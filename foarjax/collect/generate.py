@@ -32,7 +32,8 @@ class DemoRequest:
     from what a force-aware policy can observe too, except on wipe the put-down height unless
     ``put_down="feel"``; docs/decisions/data.md). ``contact_noise`` (m): std of a
     perturbation of the executed target's height during contact work, the recorded actions staying the
-    expert's (``foarjax.sim.rollout``; 0 = none); ``contact_noise_xy`` (m) the same sideways, in world x and y.
+    expert's (``foarjax.sim.rollout``; 0 = none); ``contact_noise_xy`` (m) the same sideways, in world x and y;
+    ``approach_noise_xy`` (m) sideways during approach and grasp (expert phase 0).
     ``put_down`` ("memory" | "feel", wipe tasks with
     ``expert="ft"`` only): the F/T expert puts the eraser down at the height corrected by the grasp error it
     measured on the board, or lowers it until the F/T feels the table (``ExpertConfig.put_down``).
@@ -55,6 +56,7 @@ class DemoRequest:
     expert: str = "true"
     contact_noise: float = 0.0
     contact_noise_xy: float = 0.0
+    approach_noise_xy: float = 0.0
     put_down: str = "memory"
     task_config: tuple[str, ...] = ()
     expert_config: tuple[str, ...] = ()
@@ -73,7 +75,8 @@ class DemoRequest:
         disturbance_name(self.disturbance)  # ValueError naming the choices
         if self.expert not in EXPERTS:
             raise ValueError(f"--expert must be one of {', '.join(EXPERTS)}, got {self.expert!r}")
-        for flag, value in (("--contact-noise-mm", self.contact_noise), ("--contact-noise-xy-mm", self.contact_noise_xy)):
+        for flag, value in (("--contact-noise-mm", self.contact_noise), ("--contact-noise-xy-mm", self.contact_noise_xy),
+                            ("--approach-noise-xy-mm", self.approach_noise_xy)):
             if not 0.0 <= value <= 0.02:
                 raise ValueError(f"{flag} must be between 0 and 20 mm, got {value * 1e3:g}")
         if self.put_down not in PUT_DOWNS:
@@ -205,6 +208,8 @@ def generate_demos(request: DemoRequest) -> dict:
         generator_config["contact_noise"] = request.contact_noise
     if request.contact_noise_xy > 0:
         generator_config["contact_noise_xy"] = request.contact_noise_xy
+    if request.approach_noise_xy > 0:
+        generator_config["approach_noise_xy"] = request.approach_noise_xy
     if request.put_down != "memory":
         generator_config["put_down"] = request.put_down
     if request.expert_config:
@@ -214,7 +219,8 @@ def generate_demos(request: DemoRequest) -> dict:
         steps = min(request.max_steps or task.cfg.episode_steps, task.cfg.episode_steps)
         rollout = make_collector(task, render=request.render, expert_overrides=overrides, steps=steps,
                                  steps_per_call=request.steps_per_call, contact_noise=request.contact_noise,
-                                 contact_noise_xy=request.contact_noise_xy)
+                                 contact_noise_xy=request.contact_noise_xy,
+                                 approach_noise_xy=request.approach_noise_xy)
         setup_s = time.perf_counter() - start
         run = stream_batches(rollout, episode_seeds(request.seed, request.num), request.batch, writer,
                              progress=request.progress, desc=f"{request.task} demos")

@@ -16,6 +16,8 @@ regulates it with the F/T (``--expert ft``) shows its correction in the recorded
 expert never visits, labelled with what it does there (noise injection as in DART, Laskey et al. 2017).
 ``contact_noise_xy`` (m) does the same sideways: world x and y get independent processes of that std, so
 the recorded actions show the expert bringing the pad back onto its path (the rows of wipe's zigzag).
+``approach_noise_xy`` (m) perturbs world x and y the same way during approach and grasp (expert phase 0):
+the recorded targets, still the expert's plan, lead a TCP pushed off its way to the handle back onto it.
 """
 
 from __future__ import annotations
@@ -37,6 +39,12 @@ TCP_QUAT_IN_GRIPPER = jnp.array([0.0, 1.0, 0.0, 0.0])  # robot.TCP_IN_GRIPPER as
 CONTACT_NOISE_TAU_S = 0.5
 _CONTACT_NOISE_SALT = 0xC0DE
 _CONTACT_NOISE_XY_SALT = 0xC0DF
+_APPROACH_NOISE_XY_SALT = 0xC0E0
+# the executed-target perturbations: (make_collector's argument, its key salt, the expert phase it acts in,
+# the target entries it moves (2: the height, a scalar process; slice(0, 2): world x and y))
+PERTURBATIONS = (("contact_noise", _CONTACT_NOISE_SALT, 1, 2),
+                 ("contact_noise_xy", _CONTACT_NOISE_XY_SALT, 1, slice(0, 2)),
+                 ("approach_noise_xy", _APPROACH_NOISE_XY_SALT, 0, slice(0, 2)))
 
 
 def contact_noise_step(delta, key, std: float, dt: float = CONTROL_DT, tau: float = CONTACT_NOISE_TAU_S):
@@ -56,15 +64,31 @@ def _expert_config(expert, task_name: str, overrides: dict | None):
     return cfg
 
 
+def perturb(executed, deltas, stds: dict, phase, key, t):
+    """The executed target (10,) moved by each ``PERTURBATIONS`` process whose std (``stds``, m) is set, and
+    the processes' next values (``deltas``, one per entry; a process is 0 outside its phase)."""
+    out = []
+    for (name, salt, on_phase, where), delta in zip(PERTURBATIONS, deltas):
+        if stds[name] > 0.0:
+            noise_key = jax.random.fold_in(jax.random.fold_in(key, salt), t)
+            delta = jnp.where(phase == on_phase, contact_noise_step(delta, noise_key, stds[name]), 0.0)
+            executed = executed.at[where].add(delta)
+        out.append(delta)
+    return executed, tuple(out)
+
+
 def make_collector(task, *, render: bool = True, expert_overrides: dict | None = None, steps: int | None = None,
-                   steps_per_call: int | None = None, contact_noise: float = 0.0,
-                   contact_noise_xy: float = 0.0) -> ChunkedLoop:
+                   steps_per_call: int | None = None, contact_noise: float = 0.0, contact_noise_xy: float = 0.0,
+                   approach_noise_xy: float = 0.0) -> ChunkedLoop:
     """The batched expert rollout ``keys (E, 2) -> episodes`` as a ``ChunkedLoop`` (call it; keep it to reuse
     its compilation; ``.compile(keys)`` compiles ahead). steps: T_max (default the task's
     ``episode_steps``); steps_per_call: control steps per jitted call (None: the whole episode in one);
     contact_noise: std (m) of the executed height perturbation during contact work, contact_noise_xy of the
-    sideways one in world x and y (module docstring)."""
-    for name, value in (("contact_noise", contact_noise), ("contact_noise_xy", contact_noise_xy)):
+    sideways one in world x and y, approach_noise_xy of the sideways one during approach and grasp (module
+    docstring)."""
+    stds = {"contact_noise": contact_noise, "contact_noise_xy": contact_noise_xy,
+            "approach_noise_xy": approach_noise_xy}
+    for name, value in stds.items():
         if not value >= 0.0:
             raise ValueError(f"{name} must be >= 0 (m), got {value}")
     expert = get_expert(task.name)
@@ -76,20 +100,13 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
         reset_key, expert_key, render_key = jax.random.split(key, 3)
         state = task.reset(reset_key)
         es = expert.init_expert(expert_key, task, state, expert_cfg)
-        return (state, es, jnp.zeros(()), jnp.zeros(2)), render_key
+        deltas = tuple(jnp.zeros(()) if where == 2 else jnp.zeros(2) for *_, where in PERTURBATIONS)
+        return (state, es, deltas), render_key
 
     def step_one(carry, t, render_key):
-        state, es, delta, delta_xy = carry
+        state, es, deltas = carry
         action, es, phase = expert.expert_action(task, es, state, expert_cfg)
-        executed = action
-        if contact_noise > 0.0:
-            noise_key = jax.random.fold_in(jax.random.fold_in(render_key, _CONTACT_NOISE_SALT), t)
-            delta = jnp.where(phase == 1, contact_noise_step(delta, noise_key, contact_noise), 0.0)
-            executed = executed.at[2].add(delta)
-        if contact_noise_xy > 0.0:
-            noise_key = jax.random.fold_in(jax.random.fold_in(render_key, _CONTACT_NOISE_XY_SALT), t)
-            delta_xy = jnp.where(phase == 1, contact_noise_step(delta_xy, noise_key, contact_noise_xy), 0.0)
-            executed = executed.at[:2].add(delta_xy)
+        executed, deltas = perturb(action, deltas, stds, phase, render_key, t)
         pos, rot = state.data.site_xpos[task.robot.tcp_site], state.data.xquat[task.robot.gripper_body]
         obs = {"ee_pos": pos, "ee_quat": quat_mul(rot, TCP_QUAT_IN_GRIPPER),
                "gripper_width": state.data.qpos[task.robot.qpos_adr[6]] + state.data.qpos[task.robot.qpos_adr[7]],
@@ -101,7 +118,7 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
         state = task.step(state, executed)
         out = dict(obs, action=world_target_to_camera(action, cam_to_world), phase=phase,
                    progress=state.metrics["progress"], ft=task.ft_reading(state), ft_sensor_quat=state.ft_quat)
-        return (state, es, delta, delta_xy), out
+        return (state, es, deltas), out
 
     def finish_one(carry, traj):
         state, es = carry[:2]

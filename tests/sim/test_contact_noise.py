@@ -1,7 +1,7 @@
-"""The executed-target perturbations of contact work (``make_collector(contact_noise=..., contact_noise_xy=...)``):
-the Ornstein–Uhlenbeck step against its closed-form statistics, and on wipe episodes that only contact work is
-perturbed, only what is executed (the TCP follows the perturbed target) and never what is recorded before it,
-vertically or sideways."""
+"""The executed-target perturbations (``make_collector(contact_noise=..., contact_noise_xy=...,
+approach_noise_xy=...)``): the Ornstein–Uhlenbeck step against its closed-form statistics, ``perturb``'s
+phases and entries, and on wipe episodes that only contact work is perturbed, only what is executed (the TCP
+follows the perturbed target) and never what is recorded before it, vertically or sideways."""
 
 import jax
 import jax.numpy as jnp
@@ -10,8 +10,8 @@ import pytest
 
 import foarjax.sim as sim
 from foarjax.collect.generate import DemoRequest
-from foarjax.sim.rollout import (CONTACT_NOISE_TAU_S, collect_expert_episodes, contact_noise_step, keys_from_seeds,
-                                 make_collector)
+from foarjax.sim.rollout import (CONTACT_NOISE_TAU_S, PERTURBATIONS, collect_expert_episodes, contact_noise_step,
+                                 keys_from_seeds, make_collector, perturb)
 from foarjax.sim.scene import CONTROL_DT
 
 STEPS = 70  # the default wipe expert starts its contact work at step ~50
@@ -34,6 +34,30 @@ def test_ou_step_has_the_stationary_std_and_the_autocorrelation():
     assert lag5 == pytest.approx(a ** 5, abs=0.02)
 
 
+@pytest.mark.parametrize("name, phase, moved", [("contact_noise", 1, [2]), ("contact_noise_xy", 1, [0, 1]),
+                                                 ("approach_noise_xy", 0, [0, 1])])
+def test_perturb_moves_its_entries_in_its_phase_only(name, phase, moved):
+    stds = {n: 0.0 for n, *_ in PERTURBATIONS}
+    stds[name] = 0.004
+    target = jnp.arange(10, dtype=jnp.float32)
+    deltas = tuple(jnp.zeros(()) if where == 2 else jnp.zeros(2) for *_, where in PERTURBATIONS)
+    key = jax.random.PRNGKey(4)
+    for other in {0, 1, 2} - {phase}:  # outside its phase: nothing moves and the process restarts at 0
+        executed, out = perturb(target, deltas, stds, jnp.int32(other), key, 3)
+        np.testing.assert_array_equal(executed, target)
+        assert all(float(jnp.abs(d).max()) == 0.0 for d in out)
+    executed, out = perturb(target, deltas, stds, jnp.int32(phase), key, 3)
+    changed = np.flatnonzero(np.asarray(executed) != np.asarray(target)).tolist()
+    assert changed == moved
+    i = [n for n, *_ in PERTURBATIONS].index(name)
+    np.testing.assert_allclose(np.asarray(executed)[moved] - np.asarray(target)[moved], np.atleast_1d(out[i]), atol=1e-6)
+    # each process has its own stream: the same key and step give another process other numbers
+    if name != "contact_noise_xy":
+        stds2 = dict(stds, **{name: 0.0}, contact_noise_xy=0.004)
+        _, out2 = perturb(target, deltas, stds2, jnp.int32(1), key, 3)
+        assert not np.allclose(np.atleast_1d(out2[1])[:1], np.atleast_1d(out[i])[:1])
+
+
 @pytest.fixture(scope="module")
 def pair():
     task = sim.make("wipe")
@@ -43,12 +67,14 @@ def pair():
                                                                          contact_noise=0.004))
     sideways = collect_expert_episodes(task, keys, collector=make_collector(task, render=False, steps=STEPS,
                                                                             contact_noise_xy=0.004))
-    return clean, noisy, sideways
+    approach = collect_expert_episodes(task, keys, collector=make_collector(task, render=False, steps=20,
+                                                                            approach_noise_xy=0.004))
+    return clean, noisy, sideways, approach
 
 
-@pytest.mark.slow  # three compilations of the wipe collector (~3 min on a 2-core CPU)
+@pytest.mark.slow  # four compilations of the wipe collector (~4 min on a 2-core CPU)
 def test_only_contact_work_is_perturbed(pair):
-    clean, noisy, sideways = pair
+    clean, noisy, sideways, _ = pair
     for e in range(2):
         phase = clean["phase"][e]
         assert (phase == 1).any(), "the episode should reach contact work within STEPS"
@@ -84,3 +110,21 @@ def test_bad_contact_noise_gets_one_line():
         make_collector(sim.make("wipe"), render=False, steps=2, contact_noise_xy=-1.0)
     with pytest.raises(ValueError, match="--contact-noise-xy-mm must be between 0 and 20 mm"):
         DemoRequest(contact_noise_xy=0.05).checked()
+    with pytest.raises(ValueError, match="approach_noise_xy must be >= 0"):
+        make_collector(sim.make("wipe"), render=False, steps=2, approach_noise_xy=-1.0)
+    with pytest.raises(ValueError, match="--approach-noise-xy-mm must be between 0 and 20 mm"):
+        DemoRequest(approach_noise_xy=0.05).checked()
+
+
+@pytest.mark.slow  # shares the four compilations above
+def test_the_approach_is_perturbed_sideways_and_the_plan_recorded(pair):
+    """With approach_noise_xy the TCP leaves the clean run's way to the handle in x and y from the first step,
+    while the recorded targets stay the expert's plan (the clean run's, over the approach's first steps)."""
+    clean, _, _, approach = pair
+    for e in range(2):
+        assert (clean["phase"][e, :20] == 0).all()
+        np.testing.assert_array_equal(approach["state"][e, 0], clean["state"][e, 0])
+        gap = np.abs(approach["ee_pos"][e, 2:20, :2] - clean["ee_pos"][e, 2:20, :2])
+        assert gap[:, 0].max() > 5e-4 and gap[:, 1].max() > 5e-4
+        assert np.abs(approach["ee_pos"][e, 2:20, 2] - clean["ee_pos"][e, 2:20, 2]).max() < 0.5 * gap.max()
+        np.testing.assert_allclose(approach["action"][e, :10], clean["action"][e, :10], atol=1e-5)
