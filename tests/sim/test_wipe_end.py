@@ -9,6 +9,7 @@ import pytest
 
 from foarjax import sim
 from foarjax.sim.experts import wipe as wipe_expert
+from foarjax.sim.experts import wipe_geometry
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,7 @@ def wiping():
         for wipe_end in ("ink", "path"):
             cfg = wipe_expert.ExpertConfig(grasp_knowledge="ft", wipe_end=wipe_end)
             es = wipe_expert.init_expert(expert_key, task, state, cfg)
-            length = wipe_expert._path(task, es, cfg)[1][-1]
+            length = wipe_geometry.zigzag_path(task, es, cfg)[1][-1]
             es = dict(es, subphase=jnp.asarray(wipe_expert.WIPE), path_s=path_fraction * length,
                       ink_count=jnp.sum(ink).astype(jnp.int32), pass_erased=jnp.asarray(True),
                       contact_found=jnp.asarray(True))

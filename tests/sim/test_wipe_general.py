@@ -11,6 +11,7 @@ import foarjax.sim as sim
 from foarjax.common.geometry import euler_to_matrix, quat_to_matrix
 from foarjax.sim.camera import CameraConfig
 from foarjax.sim.experts import wipe as expert
+from foarjax.sim.experts import wipe_geometry
 from foarjax.sim.rollout import collect_expert_episodes, keys_from_seeds
 from foarjax.sim.tasks.base import State
 
@@ -71,14 +72,14 @@ def test_the_put_down_spot_keeps_clear_of_the_board():
     board_rot = np.asarray(euler_to_matrix(jnp.array([0.4, -0.3, 0.2])))
     board_pos = jnp.array([0.5, -0.06, 0.1])
     es = {"place_pos": jnp.array([0.5, -0.18]), "place_yaw": jnp.float32(0.3)}
-    gap = lambda xy: float(expert._board_footprint_gap(task, board_pos, jnp.asarray(board_rot), jnp.asarray(xy)[None],
+    gap = lambda xy: float(wipe_geometry.board_footprint_gap(task, board_pos, jnp.asarray(board_rot), jnp.asarray(xy)[None],
                                                        es["place_yaw"])[0])
     assert gap(es["place_pos"]) < 0  # the tilted board overhangs the chosen spot
-    spot = np.asarray(expert._place_spot(task, es, board_pos, jnp.asarray(board_rot), cfg))
+    spot = np.asarray(wipe_geometry.place_spot(task, es, board_pos, jnp.asarray(board_rot), cfg))
     assert gap(spot) >= cfg.place_margin and gap(spot - np.array([0.0, -cfg.place_shift])) < cfg.place_margin
     assert spot[1] < -0.18 and abs(spot[0] - 0.5) < 1e-6  # straight away from the board's centre
     far = {"place_pos": jnp.array([0.5, -0.4]), "place_yaw": jnp.float32(0.3)}
-    np.testing.assert_array_equal(np.asarray(expert._place_spot(task, far, board_pos, jnp.asarray(board_rot), cfg)),
+    np.testing.assert_array_equal(np.asarray(wipe_geometry.place_spot(task, far, board_pos, jnp.asarray(board_rot), cfg)),
                                   np.asarray(far["place_pos"]))
     # a point of the board's footprint (a bottom corner projected on the table) lies inside any overlapping pad
     corner = np.asarray(board_pos) + board_rot @ np.array([0.16, -0.11, -0.008])

@@ -31,9 +31,10 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from foarjax.common.geometry import (euler_to_matrix, matrix_to_rotation_6d, move_pose_towards, quat_to_matrix,
-                                     rotation_6d_to_matrix)
+from foarjax.common.geometry import matrix_to_rotation_6d, move_pose_towards, quat_to_matrix, rotation_6d_to_matrix
 from foarjax.common.sampling import uniform
+from foarjax.sim.experts.wipe_geometry import (path_point, place_spot, rotz, tcp_for_pad, wrap_half_turn, yaw_of,
+                                              zigzag_path)
 from foarjax.sim.robot import TCP_IN_GRIPPER
 from foarjax.sim.scene import CONTROL_DT
 
@@ -113,19 +114,6 @@ def default_expert_config() -> ExpertConfig:
     return ExpertConfig()
 
 
-def _wrap_half_turn(yaw):
-    """Yaw -> (-pi/2, pi/2]: the eraser is symmetric under a half turn."""
-    return yaw - jnp.pi * jnp.round(yaw / jnp.pi)
-
-
-def _yaw_of(rot):
-    return jnp.arctan2(rot[1, 0], rot[0, 0])
-
-
-def _rotz(yaw):
-    return euler_to_matrix(jnp.stack([jnp.zeros_like(yaw), jnp.zeros_like(yaw), yaw]))
-
-
 def init_expert(key, task, state, cfg: ExpertConfig = ExpertConfig()) -> dict:
     """Per-episode expert state: the grasp it will make, its speeds and path, and the tracked target."""
     c = task.cfg
@@ -137,7 +125,7 @@ def init_expert(key, task, state, cfg: ExpertConfig = ExpertConfig()) -> dict:
     side = jnp.where(jax.random.bernoulli(keys[2]), 1.0, -1.0)
     lateral = jnp.where(kind == 3, side * uniform(keys[3], cfg.off_centre), 0.0)
     eraser_pos, eraser_rot = state.data.xpos[task.tool_body], state.data.xmat[task.tool_body]
-    eraser_yaw = _wrap_half_turn(_yaw_of(eraser_rot))
+    eraser_yaw = wrap_half_turn(yaw_of(eraser_rot))
     # fingers' centre on the handle, from the eraser's pose at reset (it rests until grasped)
     grasp_error = jnp.asarray(cfg.reach_error, jnp.float32) * jax.random.uniform(
         jax.random.fold_in(key, 2), (3,), minval=-1.0, maxval=1.0)
@@ -180,66 +168,6 @@ def _believed_grasp(task, state, es, cfg: ExpertConfig):
     return nominal_pos, jnp.eye(3)
 
 
-def _tcp_for_pad(task, pad_bottom, eraser_rot, grasp_pos, grasp_rot):
-    """TCP position and rotation that put the pad's bottom centre at ``pad_bottom`` with ``eraser_rot``."""
-    gripper_rot = eraser_rot @ grasp_rot.T
-    pad_in_gripper = grasp_pos + grasp_rot @ jnp.array([0.0, 0.0, -task.cfg.pad_half_size[2]])
-    gripper_pos = pad_bottom - gripper_rot @ pad_in_gripper
-    tcp = gripper_pos + gripper_rot @ jnp.array([0.0, 0.0, -task.robot_cfg.tcp_depth])
-    return tcp, gripper_rot @ jnp.asarray(TCP_IN_GRIPPER, jnp.float32)
-
-
-def _path(task, es, cfg: ExpertConfig):
-    """Zigzag waypoints (2 * rows, 2) of the pad centre in the board frame and the path length."""
-    c = task.cfg
-    x_end = c.ink_half_extent[0] - c.pad_half_size[0] + cfg.row_end_margin
-    rows = (jnp.arange(cfg.rows) - (cfg.rows - 1) / 2) * es["row_spacing"]
-    xs = jnp.where(jnp.arange(cfg.rows) % 2 == 0, -x_end, x_end) * es["start_side"]
-    points = jnp.stack([jnp.stack([xs, rows], -1), jnp.stack([-xs, rows], -1)], 1).reshape(-1, 2)
-    seg = jnp.linalg.norm(jnp.diff(points, axis=0), axis=-1)
-    return points, jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
-
-
-def _path_point(points, cum, s):
-    """Point at arc length s, walking the path forth and back (so repeated passes are continuous)."""
-    length = cum[-1]
-    u = jnp.mod(s, 2 * length)
-    u = jnp.where(u > length, 2 * length - u, u)
-    i = jnp.clip(jnp.searchsorted(cum, u, side="right") - 1, 0, points.shape[0] - 2)
-    t = (u - cum[i]) / jnp.maximum(cum[i + 1] - cum[i], 1e-9)
-    return points[i] + t * (points[i + 1] - points[i])
-
-
-def _board_footprint_gap(task, board_pos, board_rot, pad_xy, pad_yaw):
-    """Smallest separation (m) of the pad footprints (K, 2) at yaw ``pad_yaw`` from the board's footprint,
-    both projected on the table, over the separating axes; <= 0 where they overlap. Returns (K,)."""
-    c = task.cfg
-    hx, hy, hz = c.board_half_size
-    box = jnp.array([[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    board = board_pos[:2] + box @ board_rot[:2].T  # (8, 2)
-    px, py = c.pad_half_size[:2]
-    pad_rot = _rotz(pad_yaw)[:2, :2]
-    rect = jnp.array([[sx * px, sy * py] for sx in (-1, 1) for sy in (-1, 1)]) @ pad_rot.T  # (4, 2)
-    pads = pad_xy[:, None, :] + rect  # (K, 4, 2)
-    # the footprints' edges run along the pad's axes and the projections of the board's axes
-    edges = jnp.concatenate([pad_rot.T, board_rot[:2].T], 0)  # (5, 2)
-    axes = jnp.stack([-edges[:, 1], edges[:, 0]], -1) / jnp.maximum(jnp.linalg.norm(edges, axis=-1), 1e-9)[:, None]
-    b = board @ axes.T  # (8, 5)
-    p = pads @ axes.T  # (K, 4, 5)
-    gap = jnp.maximum(p.min(1) - b.max(0), b.min(0) - p.max(1))  # (K, 5)
-    return gap.max(-1)
-
-
-def _place_spot(task, es, board_pos, board_rot, cfg: ExpertConfig):
-    """Put-down spot (2,) of the pad centre: the episode's spot, moved away from the board's centre (on the
-    table) by the fewest ``place_shift`` steps that keep the pad ``place_margin`` clear of the board."""
-    away = es["place_pos"] - board_pos[:2]
-    away = away / jnp.maximum(jnp.linalg.norm(away), 1e-9)
-    spots = es["place_pos"] + (jnp.arange(cfg.place_shifts + 1) * cfg.place_shift)[:, None] * away
-    clear = _board_footprint_gap(task, board_pos, board_rot, spots, es["place_yaw"]) >= cfg.place_margin
-    return spots[jnp.where(jnp.any(clear), jnp.argmax(clear), cfg.place_shifts)]
-
-
 def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     """One 10 Hz decision: (action (10,) world TCP target, new expert state, phase id () int32)."""
     c = task.cfg
@@ -251,12 +179,12 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     open_width = 2 * task.handle_width
 
     grasp_point = es["grasp_point"]
-    grasp_rot = _rotz(es["grasp_yaw"]) @ jnp.asarray(TCP_IN_GRIPPER, jnp.float32)
+    grasp_rot = rotz(es["grasp_yaw"]) @ jnp.asarray(TCP_IN_GRIPPER, jnp.float32)
     up = jnp.array([0.0, 0.0, 1.0])
 
     # wiping: pad pose on the board
     believed_pos, believed_rot = _believed_grasp(task, state, es, cfg)
-    points, cum = _path(task, es, cfg)
+    points, cum = zigzag_path(task, es, cfg)
     wipe_rot = board_rot
     board_top = board_pos + normal * c.board_half_size[2]
 
@@ -264,10 +192,10 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
         return board_top + board_rot[:, :2] @ xy + normal * depth
 
     # the pad comes down where the path stands: its start, or where the expert left off when it comes back
-    path_xy = _path_point(points, cum, es["path_s"])
-    tcp_above_board, tcp_board_rot = _tcp_for_pad(task, pad_on_board(path_xy, 0.06), wipe_rot, believed_pos,
+    path_xy = path_point(points, cum, es["path_s"])
+    tcp_above_board, tcp_board_rot = tcp_for_pad(task, pad_on_board(path_xy, 0.06), wipe_rot, believed_pos,
                                                   believed_rot)
-    tcp_hover, _ = _tcp_for_pad(task, pad_on_board(path_xy, cfg.hover), wipe_rot, believed_pos, believed_rot)
+    tcp_hover, _ = tcp_for_pad(task, pad_on_board(path_xy, cfg.hover), wipe_rot, believed_pos, believed_rot)
     # Carrying the eraser in, the pad first rises above the board's top plane, extended beyond the board, by
     # ``board_clearance`` plus the most a level pad's corner reaches below its centre across that plane. The
     # carry then runs between two poses above that plane (the lift and ``tcp_above_board``), so it stays
@@ -278,23 +206,23 @@ def expert_action(task, es: dict, state, cfg: ExpertConfig = ExpertConfig()):
     believed_pad_below_tcp = task.tcp_height_above_pad(believed_pos, believed_rot)
     carry_pad_z = plane_z + (cfg.board_clearance + pad_reach) / normal[2]
     lift = jnp.maximum(es["lift_min"], carry_pad_z + believed_pad_below_tcp - lift_from[2])
-    tcp_press, _ = _tcp_for_pad(task, pad_on_board(path_xy, es["depth"]), wipe_rot, believed_pos, believed_rot)
+    tcp_press, _ = tcp_for_pad(task, pad_on_board(path_xy, es["depth"]), wipe_rot, believed_pos, believed_rot)
     # Leaving the board, the pad first rises clear of the board's highest corner: on a tilted board
     # (wipe_general) a straight move towards the table would otherwise drag the pad through the board.
     hx, hy, hz = c.board_half_size
     corners = jnp.array([[sx * hx, sy * hy, hz] for sx in (-1, 1) for sy in (-1, 1)])
     clear_z = jnp.max(board_pos[2] + corners @ board_rot[2]) + cfg.board_clearance
     lift_pad = pad_on_board(path_xy, 0.06)
-    tcp_lift, _ = _tcp_for_pad(task, lift_pad.at[2].set(jnp.maximum(lift_pad[2], clear_z)), wipe_rot, believed_pos,
+    tcp_lift, _ = tcp_for_pad(task, lift_pad.at[2].set(jnp.maximum(lift_pad[2], clear_z)), wipe_rot, believed_pos,
                                believed_rot)
-    place_rot = _rotz(es["place_yaw"])
+    place_rot = rotz(es["place_yaw"])
     # The F/T expert has measured its grasp-height error where the pad met the board (the believed depth at
     # first contact, along the eraser's axis); it corrects the put-down height by it. The others do not.
     feel = cfg.grasp_knowledge == "ft" and cfg.put_down == "feel"
     memory = cfg.grasp_knowledge == "ft" and not feel
     height_error = jnp.where(es["contact_found"], es["depth_contact"], 0.0) if memory else 0.0
-    place_xyz = jnp.concatenate([_place_spot(task, es, board_pos, board_rot, cfg), jnp.array([0.004]) + height_error])
-    tcp_place, tcp_place_rot = _tcp_for_pad(task, place_xyz, place_rot, believed_pos, believed_rot)
+    place_xyz = jnp.concatenate([place_spot(task, es, board_pos, board_rot, cfg), jnp.array([0.004]) + height_error])
+    tcp_place, tcp_place_rot = tcp_for_pad(task, place_xyz, place_rot, believed_pos, believed_rot)
     tcp_above_place = tcp_place + up * jnp.maximum(0.08, clear_z - place_xyz[2])
 
     # feeling for the table: the search goes below the believed height; the gripper opens where it was felt
