@@ -24,6 +24,8 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, HERE)
+from policy_episodes import add_eval_arguments, run_episodes  # noqa: E402
 
 MOTIONS = ("moving", "target_still", "tcp_stuck")
 
@@ -73,47 +75,20 @@ def format_table(result: dict) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--ckpt", required=True, help="a peel run folder, checkpoint or export")
-    parser.add_argument("--episodes", type=int, default=64)
-    parser.add_argument("--batch", type=int, default=None, help="environments per batch (default: all episodes)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--reactive", default="on", choices=("on", "off", "phi1", "detect"))
-    parser.add_argument("--inference-every", type=int, default=None)
-    parser.add_argument("--ensemble", default=None, choices=("act", "new", "old", "avg"))
-    parser.add_argument("--ensemble-k", type=float, default=None)
-    parser.add_argument("--contact-ensemble-k", type=float, default=None)
-    parser.add_argument("--epsilon-mm", type=float, default=None)
+    add_eval_arguments(parser, "peel")
     parser.add_argument("--press-force", type=float, default=2.0, help="N, tared wrist force of a pressing step")
     parser.add_argument("--out", default="peel_anatomy.json")
     args = parser.parse_args(argv)
 
-    import foarjax  # noqa: F401  (XLA flags)
-    import jax
-
     from foarjax.common.atomic_io import write_json_atomic
     from foarjax.common.geometry import rotation_6d_to_matrix
     from foarjax.data.augment import state_part
-    from foarjax.evaluation.closed_loop import (EvalConfig, evaluate, evaluated_keys, make_eval_task,
-                                                reset_and_render_keys)
-    from foarjax.rollout import reactive_of_args
-    from foarjax.runs.artifacts import load_trained_policy
 
-    try:
-        trained = load_trained_policy(args.ckpt)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
+    run = run_episodes(args, "peel")
+    if run is None:
         return 2
-    if trained.task != "peel":
-        print(f"error: {args.ckpt} is a {trained.task} policy; this measurement is for peel", file=sys.stderr)
-        return 2
-    cfg = EvalConfig(episodes=args.episodes, batch=args.batch or args.episodes, seed=args.seed, video_episodes=0,
-                     reactive=reactive_of_args(args))
-    task = make_eval_task(trained, cfg)
-    out = evaluate(task, trained, cfg)
-    traj, metrics = out["trajectory"], out["metrics"]
-    reset_keys, _ = reset_and_render_keys(evaluated_keys(cfg)[:args.episodes])
-    layout = task.state_layout()
-    raw = np.asarray(jax.jit(jax.vmap(lambda k: task.observe_state(task.reset(k))))(reset_keys))
+    trained, task, cfg, traj, metrics = (run[k] for k in ("trained", "task", "cfg", "trajectory", "metrics"))
+    raw, layout = run["reset_state"], run["layout"]
     centre = state_part(raw, layout, "object_pos")[:, :3]  # the cucumber: the first mocap body
     axis = np.asarray(rotation_6d_to_matrix(state_part(raw, layout, "object_rot6d")[:, :6]))[:, :, 0]
     tcp, target = np.asarray(traj["tcp_pos"], np.float64), np.asarray(traj["action"], np.float64)[..., :3]

@@ -28,6 +28,8 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))
+sys.path.insert(0, HERE)
+from policy_episodes import add_eval_arguments, run_episodes  # noqa: E402
 
 STOP_PLACES = ("no_stop", "before_grasp", "on_board", "put_down")
 
@@ -220,52 +222,24 @@ def format_tables(result: dict) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--ckpt", required=True, help="a wipe run folder, checkpoint or export")
+    add_eval_arguments(parser, "wipe")
     parser.add_argument("--data", default=None, help="the demonstrations to compare with (state observations)")
-    parser.add_argument("--episodes", type=int, default=64)
-    parser.add_argument("--batch", type=int, default=None, help="environments per batch (default: all episodes)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--reactive", default="on", choices=("on", "off", "phi1", "detect"))
-    parser.add_argument("--inference-every", type=int, default=None)
-    parser.add_argument("--ensemble", default=None, choices=("act", "new", "old", "avg"))
-    parser.add_argument("--ensemble-k", type=float, default=None, help="the act weights' decay (default 0.01)")
-    parser.add_argument("--contact-ensemble-k", type=float, default=None, help="the contact buffer's own decay")
-    parser.add_argument("--epsilon-mm", type=float, default=None, help="Algorithm 1's shift (default 6 mm)")
     parser.add_argument("--contact-force", type=float, default=4.0, help="N, tared wrist force of a contact step")
     parser.add_argument("--out", default="anatomy.json")
     args = parser.parse_args(argv)
-
-    import foarjax  # noqa: F401  (XLA flags)
-    import jax
 
     from foarjax.common.atomic_io import write_json_atomic
     from foarjax.common.geometry import rotation_6d_to_matrix
     from foarjax.data import open_dataset
     from foarjax.data.augment import state_part
-    from foarjax.evaluation.closed_loop import (EvalConfig, evaluate, evaluated_keys, make_eval_task,
-                                                reset_and_render_keys)
-    from foarjax.rollout import reactive_of_args
-    from foarjax.runs.artifacts import load_trained_policy
     from foarjax.sim.experts.wipe import ExpertConfig
 
-    try:
-        trained = load_trained_policy(args.ckpt)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
+    run = run_episodes(args, "wipe")
+    if run is None:
         return 2
-    if trained.task != "wipe":
-        print(f"error: {args.ckpt} is a {trained.task} policy; this measurement is for wipe", file=sys.stderr)
-        return 2
-    batch = args.batch or args.episodes
-    cfg = EvalConfig(episodes=args.episodes, batch=batch, seed=args.seed, video_episodes=0,
-                     reactive=reactive_of_args(args))
-    task = make_eval_task(trained, cfg)
-    out = evaluate(task, trained, cfg)
-    traj, metrics = out["trajectory"], out["metrics"]
+    trained, task, cfg, traj, metrics = (run[k] for k in ("trained", "task", "cfg", "trajectory", "metrics"))
     # the boards of the evaluated episodes, from their reset states
-    reset_keys, _ = reset_and_render_keys(evaluated_keys(cfg)[:args.episodes])
-    layout = task.state_layout()
-    raw = np.asarray(jax.jit(jax.vmap(lambda k: task.observe_state(task.reset(k))))(reset_keys))
+    raw, layout = run["reset_state"], run["layout"]
     board_pos = state_part(raw, layout, "object_pos")[:, None, :3]
     board_rot = np.asarray(rotation_6d_to_matrix(state_part(raw, layout, "object_rot6d")[:, :6]))[:, None]
     xyz = board_frame(np.asarray(traj["tcp_pos"]), board_pos, board_rot)
