@@ -64,6 +64,11 @@ def _expert_config(expert, task_name: str, overrides: dict | None):
     return cfg
 
 
+def zero_perturbations() -> tuple:
+    """The ``PERTURBATIONS`` processes at rest: () for a scalar entry, (2,) for world x and y."""
+    return tuple(jnp.zeros(()) if where == 2 else jnp.zeros(2) for *_, where in PERTURBATIONS)
+
+
 def perturb(executed, deltas, stds: dict, phase, key, t):
     """The executed target (10,) moved by each ``PERTURBATIONS`` process whose std (``stds``, m) is set, and
     the processes' next values (``deltas``, one per entry; a process is 0 outside its phase)."""
@@ -100,8 +105,7 @@ def make_collector(task, *, render: bool = True, expert_overrides: dict | None =
         reset_key, expert_key, render_key = jax.random.split(key, 3)
         state = task.reset(reset_key)
         es = expert.init_expert(expert_key, task, state, expert_cfg)
-        deltas = tuple(jnp.zeros(()) if where == 2 else jnp.zeros(2) for *_, where in PERTURBATIONS)
-        return (state, es, deltas), render_key
+        return (state, es, zero_perturbations()), render_key
 
     def step_one(carry, t, render_key):
         state, es, deltas = carry

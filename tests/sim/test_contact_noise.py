@@ -11,7 +11,7 @@ import pytest
 import foarjax.sim as sim
 from foarjax.collect.generate import DemoRequest
 from foarjax.sim.rollout import (CONTACT_NOISE_TAU_S, PERTURBATIONS, collect_expert_episodes, contact_noise_step,
-                                 keys_from_seeds, make_collector, perturb)
+                                 keys_from_seeds, make_collector, perturb, zero_perturbations)
 from foarjax.sim.scene import CONTROL_DT
 
 STEPS = 70  # the default wipe expert starts its contact work at step ~50
@@ -40,7 +40,7 @@ def test_perturb_moves_its_entries_in_its_phase_only(name, phase, moved):
     stds = {n: 0.0 for n, *_ in PERTURBATIONS}
     stds[name] = 0.004
     target = jnp.arange(10, dtype=jnp.float32)
-    deltas = tuple(jnp.zeros(()) if where == 2 else jnp.zeros(2) for *_, where in PERTURBATIONS)
+    deltas = zero_perturbations()
     key = jax.random.PRNGKey(4)
     for other in {0, 1, 2} - {phase}:  # outside its phase: nothing moves and the process restarts at 0
         executed, out = perturb(target, deltas, stds, jnp.int32(other), key, 3)

@@ -62,6 +62,12 @@ def axial_coordinates(point: jnp.ndarray, origin: jnp.ndarray, axis: jnp.ndarray
     return along, across
 
 
+def blade_moving(blade_along_prev: jnp.ndarray, blade_along: jnp.ndarray, dt: float,
+                 cfg: PeelProgressConfig) -> jnp.ndarray:
+    """() bool: the blade moved along the cucumber at ``min_speed`` or faster over the ``dt`` s interval."""
+    return jnp.abs(blade_along - blade_along_prev) >= cfg.min_speed * dt
+
+
 def peel_skin(peeled: jnp.ndarray, gouged: jnp.ndarray, blade_along_prev: jnp.ndarray, blade_along: jnp.ndarray,
               blade_lateral: jnp.ndarray, normal_force: jnp.ndarray, dt: float,
               cfg: PeelProgressConfig) -> tuple[jnp.ndarray, jnp.ndarray]:
@@ -76,7 +82,7 @@ def peel_skin(peeled: jnp.ndarray, gouged: jnp.ndarray, blade_along_prev: jnp.nd
     low = jnp.minimum(blade_along_prev, blade_along) - cfg.blade_half_thickness
     high = jnp.maximum(blade_along_prev, blade_along) + cfg.blade_half_thickness
     swept = (centres >= low) & (centres <= high) & (blade_lateral <= cfg.max_lateral)
-    moving = jnp.abs(blade_along - blade_along_prev) >= cfg.min_speed * dt
+    moving = blade_moving(blade_along_prev, blade_along, dt, cfg)
     in_band = (normal_force >= cfg.force_min) & (normal_force <= cfg.force_max)
     gouged = gouged | (swept & (normal_force > cfg.force_max))
     peeled = peeled | (swept & moving & in_band & ~gouged)
@@ -96,7 +102,7 @@ def stroke_part(blade_along_prev: jnp.ndarray, blade_along: jnp.ndarray, blade_l
     ``force_max``), ``light`` (below ``force_min``: sliding over), ``slow`` (in the band, slower than
     ``min_speed``) or ``peel`` (in the band and moving: the cells it sweeps peel unless gouged)."""
     touching = (normal_force > touch) & (jnp.abs(blade_along) <= cfg.cucumber_half_length)
-    moving = jnp.abs(blade_along - blade_along_prev) >= cfg.min_speed * dt
+    moving = blade_moving(blade_along_prev, blade_along, dt, cfg)
     off_line = blade_lateral > cfg.max_lateral
     gouge = ~off_line & (normal_force > cfg.force_max)
     light = ~off_line & (normal_force < cfg.force_min)
